@@ -26,7 +26,7 @@ from pathlib import Path
 from torch import nn
 
 from models.bev import DEFAULT_GRID, BEVGrid
-from models.config import ModelConfig, config_by_name
+from models.config import LEGACY_FIELD_VALUES, ModelConfig, config_by_name
 from models.evaluator import EvalConfig
 from models.pgmapnet import PGMapNet, build_pgmapnet
 from models.pgmapnet_config import RANGES, PGMapNetConfig, pgmapnet_config_by_name
@@ -148,6 +148,8 @@ def loss_function(model: nn.Module) -> Callable[[dict, dict], dict] | None:
 
 def _from_dict(cls, d: dict):
     fields = cls.__dataclass_fields__
+    if cls is ModelConfig:
+        d = {**LEGACY_FIELD_VALUES, **d}  # a checkpoint older than a field gets the value it was trained with
     return cls(**{k: (tuple(v) if isinstance(v, list) else v) for k, v in d.items() if k in fields})
 
 

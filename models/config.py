@@ -19,6 +19,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 VARIANTS = ("priormaskmap", "noprior", "hrmapnet")
+# fields that checkpoints written before the field existed lack: the value that reproduces those networks
+LEGACY_FIELD_VALUES = {"anchor_queries": False}
 
 
 @dataclass(frozen=True)
@@ -57,6 +59,11 @@ class ModelConfig:
     dpqg_layers: int = 1  # ours: prior encoder layers (intra- then inter-instance attention each)
     max_raster_tokens: int = 256  # ours: cap on Eq. 8 raster tokens per sample (CPU budget)
     pe_temperature: float = 10000.0  # DETR sine positional embedding temperature
+    # ours: prior-anchored queries (DPQG as query *generation*): query i < N starts at prior instance i -
+    # its reference points are the prior's points, its embedding gets that instance's encoded (C_mask-ed)
+    # tokens, and its class logit a learned bonus for the prior's class. Off with use_vector_prior=False.
+    anchor_queries: bool = True
+    anchor_cls_logit: float = 0.0  # ours: initial logit of an anchored query for its prior class (score 0.5)
 
     # --- CGPF: SCP (Eq. 10-12) and CRM (Eq. 13-14) ------------------------------------------
     tau_empty: float = 0.5  # ours: Eq. 10 cells with m_empty >= tau_empty get r = 0

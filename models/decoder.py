@@ -140,16 +140,29 @@ class MapDecoder(nn.Module):
             self.reg_heads.append(reg)
 
     def forward(
-        self, inst: torch.Tensor, value_map: torch.Tensor, inter_mask: torch.Tensor | None
+        self,
+        inst: torch.Tensor,
+        value_map: torch.Tensor,
+        inter_mask: torch.Tensor | None,
+        ref_init: torch.Tensor | None = None,
+        ref_mask: torch.Tensor | None = None,
+        cls_bias: torch.Tensor | None = None,
     ) -> list[tuple[torch.Tensor, torch.Tensor]]:
         """inst (B, Q, C) instance queries, value_map (B, C, h, w), inter_mask (Q, Q) bool (True = blocked)
-        -> per layer (logits (B, Q, K), points (B, Q, P, 2) normalised)."""
+        -> per layer (logits (B, Q, K), points (B, Q, P, 2) normalised).
+
+        Optional anchors: ref_init (B, Q, P, 2) normalised starting points used where ref_mask (B, Q) is
+        True (instead of the learned sigmoid(Linear(x))); cls_bias (B, Q, K) added to every layer's logits."""
         x = inst[:, :, None, :] + self.point_emb.weight[None, None]  # (B, Q, P, C)
         ref = torch.sigmoid(self.ref_head(x))  # (B, Q, P, 2)
+        if ref_init is not None and ref_mask is not None:
+            anchored = ref_init.clamp(INV_SIGMOID_EPS, 1.0 - INV_SIGMOID_EPS)
+            ref = torch.where(ref_mask[:, :, None, None], anchored, ref)
         outs = []
         for layer, cls, reg in zip(self.layers, self.cls_heads, self.reg_heads):
             x = layer(x, self.pos_pe(ref.detach()), ref.detach(), value_map, inter_mask)
             new_ref = torch.sigmoid(inverse_sigmoid(ref) + reg(x))  # (B, Q, P, 2)
-            outs.append((cls(x.mean(dim=2)), new_ref))
+            logits = cls(x.mean(dim=2))  # (B, Q, K)
+            outs.append((logits + cls_bias if cls_bias is not None else logits, new_ref))
             ref = new_ref.detach()
         return outs

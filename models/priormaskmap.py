@@ -14,6 +14,8 @@ Outputs (dict):
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import torch
 import torch.nn.functional as F
@@ -36,7 +38,13 @@ class PriorMaskMap(nn.Module):
         self.encoder = BEVEncoder(cfg)
         n_inst = cfg.num_queries + (cfg.num_queries_one2many if cfg.one_to_many else 0)
         self.inst_queries = nn.Embedding(n_inst, c)
-        self.pace = self.dpqg = self.scp = self.crm = self.fuse = None
+        self.pace = self.dpqg = self.scp = self.crm = self.fuse = self.anchor_proj = None
+        self.anchored = cfg.variant == "priormaskmap" and cfg.use_vector_prior and cfg.anchor_queries
+        if self.anchored:
+            self.anchor_proj = nn.Linear(c, c)  # instance token summary -> query embedding
+            # logit bonus for the prior's class: starts so that an anchored query scores anchor_cls_logit
+            start = cfg.anchor_cls_logit + math.log((1.0 - cfg.cls_prior_prob) / cfg.cls_prior_prob)
+            self.anchor_cls_gain = nn.Parameter(torch.tensor(float(start)))
         if cfg.variant == "priormaskmap":
             self.pace = PACE(cfg)
             self.dpqg = DPQG(cfg, use_vectors=cfg.use_vector_prior)
@@ -60,6 +68,33 @@ class PriorMaskMap(nn.Module):
         s = self.cfg.bev_stride
         return F.max_pool2d(raster, s) if s > 1 else raster
 
+    def _anchors(self, queries: torch.Tensor, tokens: torch.Tensor, pts: torch.Tensor, cls: torch.Tensor,
+                 valid: torch.Tensor) -> dict:
+        """Prior-anchored queries (config anchor_queries): query i < min(N, Qt) starts at prior instance i.
+
+        queries (B, Qt, C); tokens (B, N*M, C) the C_mask-ed vector tokens (Eq. 7: masked points are zero);
+        pts (B, N, M, 2) normalised; cls (B, N) long; valid (B, N) bool
+        -> {queries (B, Qt, C), ref_init (B, Qt, P, 2), ref_mask (B, Qt) bool, cls_bias (B, Qt, K)}.
+        """
+        cfg = self.cfg
+        b, n, m, _ = pts.shape
+        qt, c = queries.shape[1], queries.shape[2]
+        if m != cfg.num_points:
+            raise ValueError(f"prior vectors have {m} points, the decoder {cfg.num_points}")
+        summary = tokens.reshape(b, n, m, c).mean(dim=2) * valid[..., None].to(tokens.dtype)  # (B, N, C)
+        n = min(n, qt)  # a config with fewer queries than prior instances anchors the first ones
+        pts, cls, valid, summary = pts[:, :n], cls[:, :n], valid[:, :n], summary[:, :n]
+        extra = torch.zeros((b, qt - n, c), dtype=queries.dtype, device=queries.device)
+        queries = queries + torch.cat([self.anchor_proj(summary), extra], dim=1)  # (B, Qt, C)
+        ref_init = torch.zeros((b, qt, m, 2), dtype=pts.dtype, device=pts.device)
+        ref_init[:, :n] = pts
+        ref_mask = torch.zeros((b, qt), dtype=torch.bool, device=pts.device)
+        ref_mask[:, :n] = valid
+        onehot = F.one_hot(cls.clamp(0, cfg.num_classes - 1), cfg.num_classes).to(queries.dtype)  # (B, N, K)
+        cls_bias = torch.zeros((b, qt, cfg.num_classes), dtype=queries.dtype, device=queries.device)
+        cls_bias[:, :n] = self.anchor_cls_gain * onehot * valid[..., None].to(queries.dtype)
+        return {"queries": queries, "ref_init": ref_init, "ref_mask": ref_mask, "cls_bias": cls_bias}
+
     def forward(self, batch: dict) -> dict:
         cfg = self.cfg
         sensor = batch["sensor"]
@@ -73,6 +108,7 @@ class PriorMaskMap(nn.Module):
         n_inst = cfg.num_queries + (cfg.num_queries_one2many if use_o2m else 0)
         queries = self.inst_queries.weight[:n_inst][None].expand(b, -1, -1)  # (B, Qt, C)
         out: dict = {"pace_logits": None, "beta": None, "prior_raster_used": None}
+        anchors: dict = {}
 
         if cfg.variant == "noprior":
             ctx = f_bev
@@ -96,7 +132,11 @@ class PriorMaskMap(nn.Module):
                 if cfg.use_vector_prior:
                     pts = batch["prior_pts"].to(sensor.dtype)
                     point_keep = sample_cells(keep, pts)  # (B, N, M)
-                    tokens.append(self.dpqg.vector_tokens(pts, batch["prior_cls"].long(), batch["prior_valid"].bool(), point_keep))
+                    cls_p, valid_p = batch["prior_cls"].long(), batch["prior_valid"].bool()
+                    tokens.append(self.dpqg.vector_tokens(pts, cls_p, valid_p, point_keep))
+                    if self.anchored:
+                        anchors = self._anchors(queries, tokens[-1][0], pts, cls_p, valid_p)
+                        queries = anchors.pop("queries")
                 queries = self.dpqg(queries, tokens)
                 f_enh = self.scp(f_bev, probs, small) if self.scp is not None else f_bev
                 if self.crm is not None:
@@ -107,7 +147,8 @@ class PriorMaskMap(nn.Module):
 
         seg = F.interpolate(self.seg_head(ctx), size=(cfg.bev_rows, cfg.bev_cols), mode="bilinear", align_corners=False)
         out["seg_logits"] = seg
-        layers = self.decoder(queries, ctx, self._inter_mask(n_inst, sensor.device))
+        layers = self.decoder(queries, ctx, self._inter_mask(n_inst, sensor.device), anchors.get("ref_init"),
+                              anchors.get("ref_mask"), anchors.get("cls_bias"))
         q = cfg.num_queries
         one = [{"pred_logits": lg[:, :q], "pred_pts": p[:, :q]} for lg, p in layers]
         out.update(one[-1])

@@ -31,7 +31,7 @@ from pathlib import Path
 import torch
 from torch import nn
 
-from models.config import ModelConfig
+from models.config import LEGACY_FIELD_VALUES, ModelConfig
 from models.losses import compute_losses
 
 
@@ -103,6 +103,7 @@ def config_to_dict(cfg) -> dict:
 
 def model_config_from_dict(d: dict) -> ModelConfig:
     fields = ModelConfig.__dataclass_fields__
+    d = {**LEGACY_FIELD_VALUES, **d}  # a checkpoint older than a field gets the value it was trained with
     return ModelConfig(**{k: (tuple(v) if isinstance(v, list) else v) for k, v in d.items() if k in fields})
 
 

@@ -309,6 +309,44 @@ def test_every_variant_forward_backward(batch, variant, flags):
     assert not no_grad, f"parameters without gradient: {no_grad[:5]}"
 
 
+def test_anchored_queries_start_as_the_prior(batch):
+    """Prior-anchored queries: an untrained network already outputs the valid prior instances with
+    their class at score 0.5 (the copy-the-prior starting point training improves on)."""
+    torch.manual_seed(0)
+    model = build_model(tiny()).eval()
+    with torch.no_grad():
+        out = model(batch)
+    valid = batch["prior_valid"].bool()  # (B, N)
+    n = valid.shape[1]
+    assert valid.any()
+    pts = out["pred_pts"][:, :n][valid]  # (V, 20, 2)
+    assert torch.allclose(pts, batch["prior_pts"][valid].clamp(1e-5, 1 - 1e-5), atol=1e-4)
+    scores = out["pred_logits"][:, :n][valid].sigmoid()  # (V, 3)
+    cls = batch["prior_cls"].long()[valid]
+    assert torch.allclose(scores.gather(1, cls[:, None]).squeeze(1), torch.full_like(cls, 0.5, dtype=torch.float32), atol=0.2)
+    assert torch.equal(scores.argmax(1), cls)
+    # without anchors (or without the vector prior) nothing starts at the prior
+    for flags in ({"anchor_queries": False}, {"use_vector_prior": False}):
+        plain = build_model(replace(tiny(), **flags)).eval()
+        with torch.no_grad():
+            assert plain(batch)["pred_logits"].sigmoid().max() < 0.1
+
+
+def test_checkpoints_older_than_anchors_load_without_them(tmp_path):
+    from changedet.model_zoo import load_network
+    from models.train import config_to_dict, save_weights
+
+    model = build_model(replace(tiny(), anchor_queries=False))
+    path = tmp_path / "old.pt"
+    save_weights(model, path, {"family": "priormaskmap"})
+    ck = torch.load(path, weights_only=False)
+    del ck["model_config"]["anchor_queries"]  # as written before the field existed
+    assert "anchor_queries" not in ck["model_config"] and config_to_dict(model.cfg)["anchor_queries"] is False
+    torch.save(ck, path)
+    loaded, _, _ = load_network(path)
+    assert loaded.anchored is False
+
+
 def test_noprior_needs_only_the_sensor(batch):
     model = build_model(tiny("noprior")).eval()
     with torch.no_grad():
