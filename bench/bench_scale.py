@@ -1,6 +1,7 @@
 """Benchmark: the tile store at fleet scale, with synthetic evidence (issue 9, "Scale").
 
     nice -n 19 .venv/bin/python -m bench.bench_scale [--rows 100000000] [--tiles 1000000] [--logs 100]
+                                                     [--road-share 0.2] [--memory-limit 8GB] [--dir /tmp]
                                                      [--dask] [--json OUT.json]
 
 A region of `--tiles` 50 m tiles (a square, 1,000,000 tiles = 50 km x 50 km), `--road-share` of them
@@ -10,16 +11,17 @@ and by this process's CPU time (DuckDB's threads included; on the shared 2-core 
 mostly measures the other jobs):
 
   bulk      the synthetic rows are generated and inserted by DuckDB itself (not the ingest path;
-            only to reach the table size quickly)
+            only to reach the table size quickly), `bulk_chunk_rows` rows per transaction
   ingest    `--ingest-logs` synthetic logs of `--cells-per-log` cells each through the REAL ingest
             path (`changedet.ingest.ingest_traversal`: one transaction per log with its registry row,
             GROUP BY + MERGE into cell_evidence), first into an empty store, then into the full one:
             rows/s at both table sizes
-  decide    `changedet.decide.decide_tiles` over all the region's per-(tile, log) rows
+  decide    `changedet.decide.decide_tiles` over all the region's per-(tile, log) rows (it rewrites
+            `changed_tile_state` in its transaction; `sync` times that rewrite alone once more)
   wgs84     `changedet.patches.refresh_tile_wgs84` (lon/lat bounds of every decided tile, pyproj)
   query     the changed-tiles queries, as `changedet tiles --state changed` and `changedet sql --named
             tiles_changed_since` run them (read-only connection, views as TEMP views): median and p95
-            of `--repeat` runs; target < 50 ms
+            of `--repeat` runs; target < 50 ms. `--road-share 1` decides every tile of the region
   export    a synthetic street grid covering `--export-km2` (streets every 100 m, two curbs and a
             divider per street and block, a crosswalk per arm at each junction) imported, then
             `mapstore.geojson_io.export_geojson` of that bbox
@@ -30,7 +32,8 @@ mostly measures the other jobs):
             `--runner dask` with 1 worker and with 2 workers (prefect-dask; a temporary Prefect server)
 
 Everything printed is measured at the size given; `extrapolated` entries scale the measured rates
-linearly to 100 M rows and are labelled so.
+linearly to 100 M rows and are labelled so. `peak_rss_mb` is this process's peak resident set (DuckDB
+included; the night stage's children are measured apart).
 """
 
 from __future__ import annotations
@@ -50,7 +53,7 @@ from pathlib import Path
 
 import numpy as np
 
-from changedet.decide import decide_tiles
+from changedet.decide import decide_tiles, sync_changed_tiles
 from changedet.evidence import TraversalEvidence
 from changedet.ingest import IngestMeta, ingest_traversal
 from mapstore import tiles
@@ -77,6 +80,10 @@ class ScaleConfig:
     export_km2: float = 10.0  # area of the GeoJSON export (issue 9)
     street_spacing_m: float = 100.0  # synthetic street grid of the export stage (a European block)
     repeat: int = 20  # runs of each query for median / p95
+    bulk_chunk_rows: int = 10_000_000  # cell rows per bulk transaction: bounds DuckDB's transaction-local
+    #                                    storage and index delta (one 100 M-row INSERT holds them all at once)
+    memory_limit: str | None = None  # DuckDB memory_limit for the big store (None: DuckDB's 80% of RAM);
+    #                                  on a shared machine pass e.g. 8GB so the run cannot starve the others
     seed: int = 0
     dask: bool = False
     dask_logs: int = 8
@@ -111,13 +118,20 @@ def bulk_load(store: MapStore, cfg: ScaleConfig) -> dict:
     tile_of = lambda k: (f"((CAST(({k}) * {step} // {side} AS BIGINT) - {side // 2}) * 4294967296 "
                          f"+ (({k}) * {step} % {side} - {side // 2}) + 2147483648)")
     t = _clock()
-    store.con.execute(f"""
-        INSERT INTO cell_evidence
-        SELECT '{REGION}', {tile_of(f"i // {per_tile}")} AS tile_id,
-               CAST((i % {per_tile}) * {stride} AS INTEGER) AS cell, {cfg.traversals},
-               (hash(i) % 1000) / 1000.0 * {cfg.traversals}, (hash(i + 1) % 100) / 1000.0,
-               (hash(i + 2) % 1000) / 1000.0, TIMESTAMP '{T0}' + to_seconds(i % 86400)
-        FROM range({n_rows}) AS g(i)""")
+    chunks = []
+    for start in range(0, n_rows, cfg.bulk_chunk_rows):
+        stop = min(n_rows, start + cfg.bulk_chunk_rows)
+        tc = _clock()
+        with store.transaction():
+            store.con.execute(f"""
+                INSERT INTO cell_evidence
+                SELECT '{REGION}', {tile_of(f"i // {per_tile}")} AS tile_id,
+                       CAST((i % {per_tile}) * {stride} AS INTEGER) AS cell, {cfg.traversals},
+                       (hash(i) % 1000) / 1000.0 * {cfg.traversals}, (hash(i + 1) % 100) / 1000.0,
+                       (hash(i + 2) % 1000) / 1000.0, TIMESTAMP '{T0}' + to_seconds(i % 86400)
+                FROM range({start}, {stop}) AS g(i)""")
+        chunks.append({"rows": stop - start, **_since(tc)})
+        print(f"bulk: {stop:,} of {n_rows:,} cell rows, chunk {chunks[-1]['wall_s']} s", file=sys.stderr, flush=True)
     cells = _since(t)
     n_changed = max(1, int(n_road * cfg.changed_share))
     changed_every = max(1, n_road // n_changed)
@@ -131,7 +145,8 @@ def bulk_load(store: MapStore, cfg: ScaleConfig) -> dict:
     trav = _since(t)
     return {"cell_rows": n_rows, "cells_per_road_tile": per_tile, "road_tiles": n_road,
             "tile_traversal_rows": n_road * cfg.traversals, "tiles_voting_changed": (n_road + changed_every - 1)
-            // changed_every, "cells": cells | {"rows_per_s": round(n_rows / max(cells["wall_s"], 1e-9))},
+            // changed_every, "cells": cells | {"rows_per_s": round(n_rows / max(cells["wall_s"], 1e-9)),
+                                                "chunks": chunks},
             "tile_traversals": trav}
 
 
@@ -173,6 +188,19 @@ def ingest_logs(store: MapStore, cfg: ScaleConfig, tag: str, seed: int) -> dict:
 # ---------------------------------------------------------------- queries
 
 
+# The changed-tiles query as the views ran it before sql/migrations/003_changed_tile_state.sql (a scan of
+# tile_state filtered on state, hash-joined to all of tile_wgs84), timed beside the new one for comparison.
+OLD_CHANGED_TILES = """
+WITH t AS (SELECT s.*, ((s.tile_id % 4294967296) + 4294967296) % 4294967296 AS low_word FROM tile_state s),
+k AS (SELECT t.*, (t.tile_id - t.low_word) // 4294967296 AS tx, t.low_word - 2147483648 AS ty FROM t)
+SELECT k.region, k.tile_id, k.tx, k.ty, k.state, k.posterior, k.support, k.last_seen,
+       CAST(k.tx AS DOUBLE) * 50 AS xmin, CAST(k.ty AS DOUBLE) * 50 AS ymin,
+       CAST(k.tx + 1 AS DOUBLE) * 50 AS xmax, CAST(k.ty + 1 AS DOUBLE) * 50 AS ymax,
+       g.lon_min, g.lat_min, g.lon_max, g.lat_max
+FROM k LEFT JOIN tile_wgs84 g ON g.region = k.region AND g.tile_id = k.tile_id
+WHERE k.region = ? AND k.state = ? ORDER BY k.region, k.tile_id"""
+
+
 def query_latency(db: Path, cfg: ScaleConfig, bbox: tuple[float, float, float, float]) -> dict:
     import sql as sql_files
     from changedet.sqlshell import lock_down
@@ -187,16 +215,20 @@ def query_latency(db: Path, cfg: ScaleConfig, bbox: tuple[float, float, float, f
                                       [REGION, "changed"]),
             "changed_tiles view": ("SELECT * FROM changed_tiles WHERE region = ?", [REGION]),
             "tiles_changed_since (bbox)": (sql_files.query("tiles_changed_since"), [36500, *bbox]),
+            "before 003: tile_state JOIN tile_wgs84": (OLD_CHANGED_TILES, [REGION, "changed"]),
         }
         for name, (q, params) in queries.items():
-            times, n = [], 0
+            times, cpu, n = [], [], 0
             for _ in range(cfg.repeat):
-                t = time.perf_counter()
+                t, c = _clock()
                 n = len(store.con.execute(q, params).fetchall())
-                times.append((time.perf_counter() - t) * 1000)
+                w1, c1 = _clock()
+                times.append((w1 - t) * 1000)
+                cpu.append((c1 - c) * 1000)  # this process's CPU (DuckDB's threads too): less the other jobs'
             times.sort()
             out[name] = {"rows": n, "median_ms": round(statistics.median(times), 2),
-                         "p95_ms": round(times[int(0.95 * (len(times) - 1))], 2)}
+                         "p95_ms": round(times[int(0.95 * (len(times) - 1))], 2),
+                         "cpu_median_ms": round(statistics.median(cpu), 2)}
         out["plan"] = "\n".join(r[1] for r in store.con.execute(
             "EXPLAIN SELECT * FROM tile_overview WHERE region = ? AND state = 'changed'", [REGION]).fetchall())
     return out
@@ -326,6 +358,11 @@ def dask_stage(cfg: ScaleConfig, folder: Path) -> dict:
 # ---------------------------------------------------------------- main
 
 
+def _stage(name: str, numbers: dict) -> None:
+    """Progress on stderr as each stage ends (a long run can be followed, and stopped with its partial figures)."""
+    print(f"[{datetime.now():%H:%M:%S}] {name}: {json.dumps(numbers, default=str)}", file=sys.stderr, flush=True)
+
+
 def run(cfg: ScaleConfig, folder: Path) -> dict:
     res: dict = {"config": asdict(cfg), "cpus": os.cpu_count(),
                  "load_avg_at_start": [round(x, 1) for x in os.getloadavg()]}
@@ -333,16 +370,26 @@ def run(cfg: ScaleConfig, folder: Path) -> dict:
     with MapStore.open(folder / "empty.db") as store:
         store.add_region(tmerc_region(REGION, 24.94, 60.17))
         res["ingest_empty"] = ingest_logs(store, cfg, "empty", 1)
+    _stage("ingest into an empty store", res["ingest_empty"])
     with MapStore.open(db) as store:
+        if cfg.memory_limit is not None:
+            store.con.execute(f"SET memory_limit = '{cfg.memory_limit}'")
+            store.con.execute(f"SET temp_directory = '{folder / 'duckdb_tmp'}'")
         store.add_region(tmerc_region(REGION, 24.94, 60.17))
         res["bulk"] = bulk_load(store, cfg)
+        _stage("bulk", res["bulk"]["cells"] | {"chunks": len(res["bulk"]["cells"]["chunks"])})
         res["ingest_full"] = ingest_logs(store, cfg, "full", 2)
+        _stage("ingest into the full store", res["ingest_full"])
         res["table_rows"] = {t: store.con.execute(f"SELECT count(*) FROM {t}").fetchone()[0]
                              for t in ("cell_evidence", "tile_traversals")}
         t = _clock()
         decided = decide_tiles(store, REGION)
         res["decide"] = _since(t) | {"tiles": len(decided),
                                      "changed": sum(d.state == "changed" for d in decided)}
+        _stage("decide", res["decide"])
+        t = _clock()
+        n = sync_changed_tiles(store, REGION)
+        res["sync"] = _since(t) | {"changed_tile_rows": n}
         from changedet.patches import refresh_tile_wgs84
 
         t = _clock()
@@ -350,10 +397,14 @@ def run(cfg: ScaleConfig, folder: Path) -> dict:
             n = refresh_tile_wgs84(store, REGION)
         res["wgs84"] = _since(t) | {"tiles": n}
         res["export"] = export_stage(store, cfg, folder / "export.geojson")
+        _stage("export", res["export"])
     res["db_bytes"] = db.stat().st_size
     side = _grid_side(cfg.tiles) * tiles.TILE_SIZE / 2
     res["query"] = query_latency(db, cfg, (-side, -side, 0.0, 0.0))
+    _stage("query", {k: v for k, v in res["query"].items() if k != "plan"} | {"db_bytes": res["db_bytes"]})
+    res["peak_rss_mb"] = round(_vm_hwm_mb(), 1)
     res["night_memory"] = night_memory(cfg, folder)
+    _stage("night memory", {"runs": res["night_memory"]})
     res["dask"] = dask_stage(cfg, folder) if cfg.dask else {"skipped": "run with --dask"}
     scale = FLEET_ROWS / max(res["bulk"]["cell_rows"], 1)
     res["extrapolated_to_100M_rows"] = {
@@ -375,13 +426,19 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--ingest-logs", type=int, default=d.ingest_logs)
     ap.add_argument("--repeat", type=int, default=d.repeat)
     ap.add_argument("--seed", type=int, default=d.seed)
+    ap.add_argument("--road-share", type=float, default=d.road_share,
+                    help="share of the tiles with evidence (1 = every tile of the region decided)")
+    ap.add_argument("--memory-limit", default=d.memory_limit, help="DuckDB memory_limit of the big store, e.g. 8GB")
     ap.add_argument("--dask", action="store_true")
     ap.add_argument("--dask-logs", type=int, default=d.dask_logs)
     ap.add_argument("--dir", type=Path, default=None, help="work folder (default: a temporary one)")
     ap.add_argument("--json", type=Path, default=None, help="write the results here too")
     a = ap.parse_args(argv)
+    if not 0.0 < a.road_share <= 1.0:
+        ap.error(f"--road-share must be in (0, 1], got {a.road_share}")
     cfg = ScaleConfig(rows=a.rows, tiles=a.tiles, logs=a.logs, ingest_logs=a.ingest_logs, repeat=a.repeat,
-                      seed=a.seed, dask=a.dask, dask_logs=a.dask_logs)
+                      seed=a.seed, dask=a.dask, dask_logs=a.dask_logs, road_share=a.road_share,
+                      memory_limit=a.memory_limit)
     with tempfile.TemporaryDirectory(dir=a.dir) as tmp:
         res = run(cfg, Path(tmp))
     text = json.dumps(res, indent=2, default=str)

@@ -15,6 +15,11 @@
      recall and delay in traversals, false updates, chamfer AP in the changed areas of the map before
      (copy-prior) and after the update, patch geometry error and retire accuracy.
 
+With `frames="model"`, `vectors` picks the network whose vectors build the patches: "priormaskmap" (the
+one that also gives PACE) or "pgmapnet" / "pgmapnet:PATH" (`changedet.pg_source.PGFrameSource`: PACE
+still from PriorMaskMap). The patch geometry error is also reported under a key naming that source,
+``patch_geometry_error_<source>`` (source "oracle" with oracle frames), so runs with either compare.
+
 It returns one JSON-able dict (the CLI `changedet bench changes` prints it). Nothing outside the
 temporary folder is written unless `workdir` is given (then the store, logs and truth stay there).
 """
@@ -35,6 +40,7 @@ from changedet import metrics as M
 from changedet.infer import ModelFrameSource, PriorSnapshot, make_source
 from changedet.night import NightConfig, discover_logs, merge_results, run_log, tile_states, update_region
 from changedet.patch_lifecycle import list_patches
+from changedet.pg_source import PG_SPEC, PGFrameSource, parse_pg_spec
 from changedet.synth.drives import DriveConfig
 from changedet.synth.mix import ChangeMix
 from changedet.synth.simulate import SimulateConfig, make_scenario, write_night, write_truth
@@ -42,6 +48,7 @@ from mapstore.importers import ImportResult, reproject
 from mapstore.store import MapStore
 
 REGION = "bench"
+VECTOR_SOURCES = ("priormaskmap", PG_SPEC)  # --vectors (also "pgmapnet:PATH")
 
 
 @dataclass(frozen=True)
@@ -181,23 +188,43 @@ def _states(store: MapStore, region: str, which: tuple[str, ...]) -> set[int]:
     return {s["tile_id"] for s in tile_states(store, region) if s["state"] in which}
 
 
+def vector_source(frames: str, vectors: str, checkpoint: str | Path | None = None, seed: int = 0):
+    """(frame source, name of the vector source) for `frames` ("model" | "oracle") and `vectors`
+    ("priormaskmap" | "pgmapnet" | "pgmapnet:PATH"); ValueError for an unknown or impossible choice."""
+    pg = parse_pg_spec(vectors)
+    if pg is None and vectors != "priormaskmap":
+        raise ValueError(f"--vectors must be one of {', '.join(VECTOR_SOURCES)} (or pgmapnet:PATH), got {vectors!r}")
+    if pg is None:
+        source = make_source(frames, checkpoint, seed)
+        return source, ("oracle" if frames == "oracle" else "priormaskmap")
+    if frames != "model":
+        raise ValueError(f"--vectors {vectors}: PGMapNet vectors need --frames model (got --frames {frames})")
+    return PGFrameSource(pg, checkpoint), PG_SPEC
+
+
 def run_change_benchmark(map_source: str | Sequence[str], n_changes: int, traversals: int, seed: int = 0,
                          frames: str = "oracle", cfg: ChangeBenchConfig = ChangeBenchConfig(),
-                         checkpoint: str | Path | None = None, workdir: str | Path | None = None) -> dict[str, Any]:
+                         checkpoint: str | Path | None = None, workdir: str | Path | None = None,
+                         vectors: str = "priormaskmap") -> dict[str, Any]:
     """The whole benchmark (module docstring); returns the metrics as a JSON-able dict."""
     if n_changes < 0:
         raise ValueError(f"--changes must be >= 0, got {n_changes}")
     if traversals < 1:
         raise ValueError(f"--traversals must be >= 1, got {traversals}")
     sources = [map_source] if isinstance(map_source, str) else list(map_source)
-    source = make_source(frames, checkpoint, seed)
+    source, vectors_name = vector_source(frames, vectors, checkpoint, seed)
     if isinstance(source, ModelFrameSource):
         source.check()  # a missing checkpoint fails before anything is simulated
     if workdir is not None:
         Path(workdir).mkdir(parents=True, exist_ok=True)
-        return _run(sources, n_changes, traversals, seed, frames, source, cfg, Path(workdir))
-    with tempfile.TemporaryDirectory(prefix="changedet-bench-") as tmp:
-        return _run(sources, n_changes, traversals, seed, frames, source, cfg, Path(tmp))
+        res = _run(sources, n_changes, traversals, seed, frames, source, cfg, Path(workdir))
+    else:
+        with tempfile.TemporaryDirectory(prefix="changedet-bench-") as tmp:
+            res = _run(sources, n_changes, traversals, seed, frames, source, cfg, Path(tmp))
+    g = res["patch_geometry_error"]
+    res["vectors"] = vectors_name
+    res[f"patch_geometry_error_{vectors_name}"] = {k: g[k] for k in ("median_m", "p90_m", "n", "unmatched")}
+    return res
 
 
 def _run(sources: list[str], n_changes: int, traversals: int, seed: int, frames: str, source,
@@ -225,7 +252,7 @@ def _run(sources: list[str], n_changes: int, traversals: int, seed: int, frames:
             timings["simulate"] += time.perf_counter() - t
             t = time.perf_counter()
             disc = discover_logs(store, logs)
-            snap = PriorSnapshot.from_store(store, REGION)
+            snap = PriorSnapshot.from_store(store, REGION, context=isinstance(source, PGFrameSource))
             results = [run_log(snap, p, source, cfg.night.evidence, cfg.night.infer) for p in disc.pending]
             timings["process"] += time.perf_counter() - t
             t = time.perf_counter()
@@ -379,6 +406,7 @@ def target_check(res: dict[str, Any], f1_target: float, cfg: ChangeBenchConfig =
 
 __all__ = [
     "REGION",
+    "VECTOR_SOURCES",
     "ChangeBenchConfig",
     "import_sources",
     "read_map_source",
@@ -386,4 +414,5 @@ __all__ = [
     "score",
     "split_drivable",
     "target_check",
+    "vector_source",
 ]

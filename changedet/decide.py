@@ -25,6 +25,11 @@ independent traversals (distinct logs) voted "changed"; `suspect` when P(C | vot
 otherwise. `patched` is set by `reset_tiles` when a patch changed the tile's prior (its
 evidence is cleared); it stays until new evidence makes the tile suspect or changed again.
 `support` in `tile_state` is the number of traversals that voted "changed".
+
+Both writers of `tile_state` (`decide_tiles`, `reset_tiles`) rewrite the region's rows of the small
+table `changed_tile_state` (the 'changed' and 'patched' tiles with their bounds, WGS84 included) in
+the same transaction (`sync_changed_tiles`), so the changed-tiles views never read the 1 M-row tables
+(issue 9; sql/migrations/003_changed_tile_state.sql).
 """
 
 from __future__ import annotations
@@ -39,6 +44,7 @@ import pyarrow as pa
 import sql as sql_files
 
 STATES = ("unchanged", "suspect", "changed", "patched")
+CHANGED_STATES = ("changed", "patched")  # the states changed_tile_state holds (its CHECK, sql/migrations/003)
 SECONDS_PER_DAY = 86400.0
 
 
@@ -200,6 +206,7 @@ def decide_tiles(store, region: str, config: DecisionConfig = DecisionConfig(), 
                               {"region": region}).fetchall()
         finally:
             store.con.unregister("delta_state")
+        sync_changed_tiles(store, region)
     stored = {t: s for t, s, *_ in _tile_states(store, region)}
     return [TileDecision(int(t), stored.get(int(t), s), float(p), int(k), int(n), last[i].astype(datetime))
             for i, (t, s, p, k, n) in enumerate(zip(tiles_u, state, post, support, n_votes))]
@@ -227,7 +234,32 @@ def reset_tiles(store, region: str, tile_ids: Iterable[int], drop_observations: 
                 store.con.execute(sql_files.read_sql(f"queries/{q}"), {"region": region}).fetchall()
         finally:
             store.con.unregister("reset_ids")
+        sync_changed_tiles(store, region)
     return len(ids)
+
+
+def sync_changed_tiles(store, region: str) -> int:
+    """Rewrite the region's rows of `changed_tile_state` from `tile_state`; returns the rows written.
+
+    Runs in one transaction (joins the caller's: call it inside the transaction that wrote `tile_state`).
+    'changed' / 'patched' tiles without WGS84 bounds get them first (pyproj, `changedet.patches.wgs84_bounds`,
+    also stored in `tile_wgs84`), so the table's lon/lat are filled; ~1,000 tiles a night, milliseconds.
+    """
+    from changedet.patches import wgs84_bounds  # patches builds on the decisions; imported only here
+
+    with store.transaction():
+        missing = np.asarray([r[0] for r in store.con.execute(
+            sql_files.query("changed_tiles_missing_wgs84"), {"region": region}).fetchall()], dtype=np.int64)  # (M,)
+        if len(missing):
+            b = wgs84_bounds(store.get_region(region), list(missing))  # (M, 4)
+            store.con.register("new_wgs84", pa.table({"tile_id": missing, "lon_min": b[:, 0], "lat_min": b[:, 1],
+                                                      "lon_max": b[:, 2], "lat_max": b[:, 3]}))
+            try:
+                store.con.execute(sql_files.query("tile_wgs84_insert"), {"region": region}).fetchall()
+            finally:
+                store.con.unregister("new_wgs84")
+        store.con.execute(sql_files.query("changed_tiles_delete"), {"region": region}).fetchall()
+        return int(store.con.execute(sql_files.query("changed_tiles_insert"), {"region": region}).fetchall()[0][0])
 
 
 def tiles_in_state(store, region: str, state: str) -> set[int]:

@@ -1,8 +1,9 @@
 """Frame inference: one drive log -> per-frame `FrameOutputs` -> the traversal's evidence.
 
-Two frame sources share one interface, `source.frames(log, prior) -> list[FrameOutputs]`, where
-`log` is a validated `changedet.logs.DriveLog` and `prior` a `mapstore.window.WindowIndex` over the
-region's prior map:
+The frame sources share one interface, `source.frames(log, prior, context=None) -> list[FrameOutputs]`,
+where `log` is a validated `changedet.logs.DriveLog`, `prior` a `mapstore.window.WindowIndex` over the
+region's prior map and `context` the region's `changedet.pg_source.RegionContext` (SD roads and earlier
+observations; only PGMapNet reads it):
 
 * `ModelFrameSource(checkpoint)` - the shipped PriorMaskMap network. Per frame: the prior window
   around the (reported) pose in the ego frame, clipped to the `max_prior` instances nearest the
@@ -10,6 +11,9 @@ region's prior map:
   sensor frame from the log; frames batched through the network; outputs are the PACE
   probabilities (softmax of `pace_logits`), the refined mask beta and the scored vectors
   (`models.priormaskmap.postprocess`, ego metres) above `score_threshold`.
+* `PGFrameSource(pg_checkpoint)` (`changedet.pg_source`) - the same PriorMaskMap for PACE and beta (the
+  decisions), PGMapNet for the vectors (the patches). `make_source("model", "pgmapnet")` or
+  `"pgmapnet:PATH"` selects it: what `changedet run --model pgmapnet[:PATH]` passes through the flow.
 * `OracleFrameSource()` - `changedet.oracle` on the log's ground truth (kept beside the log,
   `changedet.logs.read_ground_truth`) and the same prior window: for tests, benchmarks of the
   aggregation, and `changedet run --frames oracle` on simulated logs. Its noise is seeded per log
@@ -18,8 +22,9 @@ region's prior map:
 `process_log(prior, log_dir, source)` reads and validates the log (a defect is a `LogError`, which
 the nightly flow quarantines), runs the source and returns the `TraversalEvidence`
 (`changedet.evidence.traversal_evidence`). It writes nothing, so workers run it in parallel and the
-flow, the single writer, merges what they return. `PriorSnapshot` carries one region's prior to
-the workers: it pickles as its elements and builds its window index once per process.
+flow, the single writer, merges what they return. `PriorSnapshot` carries one region's prior (and, by
+default, its `RegionContext`) to the workers: it pickles as its elements and rows and builds its
+window indexes once per process.
 """
 
 from __future__ import annotations
@@ -63,26 +68,32 @@ class InferConfig:
 class FrameSource(Protocol):
     name: str
 
-    def frames(self, log: DriveLog, prior: WindowIndex) -> list[FrameOutputs]: ...
+    def frames(self, log: DriveLog, prior: WindowIndex, context: Any = None) -> list[FrameOutputs]: ...
 
 
 # ---------------------------------------------------------------- the prior, shipped to workers
 
 
 class PriorSnapshot:
-    """One region's prior map at one version; pickles as its elements, indexes lazily (once per process)."""
+    """One region's prior map at one version (and its RegionContext); pickles as its elements and rows,
+    indexes lazily (once per process)."""
 
-    def __init__(self, region: str, version: int, elements: list[MapElement]):
+    def __init__(self, region: str, version: int, elements: list[MapElement], context: Any = None):
         self.region = region
         self.version = int(version)
         self.elements = list(elements)
+        self.context = context  # changedet.pg_source.RegionContext or None
         self._index: WindowIndex | None = None
         self._lock = threading.Lock()
 
     @classmethod
-    def from_store(cls, store, region: str, version: int | None = None) -> PriorSnapshot:
+    def from_store(cls, store, region: str, version: int | None = None, context: bool = True) -> PriorSnapshot:
+        """The region's prior at `version` (default current); `context`: also read its SD roads and
+        observations for PGMapNet (rows only; parsed and indexed in the worker that needs them)."""
+        from changedet.pg_source import RegionContext
+
         v = store.current_version(region) if version is None else int(version)
-        return cls(region, v, store.elements(region, v))
+        return cls(region, v, store.elements(region, v), RegionContext.from_store(store, region) if context else None)
 
     @property
     def index(self) -> WindowIndex:
@@ -102,10 +113,10 @@ class PriorSnapshot:
                 float(b[:, 2].max() + margin), float(b[:, 3].max() + margin))
 
     def __getstate__(self) -> dict:
-        return {"region": self.region, "version": self.version, "elements": self.elements}
+        return {"region": self.region, "version": self.version, "elements": self.elements, "context": self.context}
 
     def __setstate__(self, state: dict) -> None:
-        self.__init__(state["region"], state["version"], state["elements"])
+        self.__init__(state["region"], state["version"], state["elements"], state.get("context"))
 
 
 # ---------------------------------------------------------------- the oracle source
@@ -127,7 +138,7 @@ class OracleFrameSource:
         self.config = config if config is not None else OracleConfig()
         self.seed = int(seed)
 
-    def frames(self, log: DriveLog, prior: WindowIndex) -> list[FrameOutputs]:
+    def frames(self, log: DriveLog, prior: WindowIndex, context: Any = None) -> list[FrameOutputs]:
         from changedet.oracle import OracleFrameSource as Oracle
 
         try:
@@ -227,10 +238,20 @@ class ModelFrameSource:
     def __setstate__(self, s: dict) -> None:
         self.__init__(s["checkpoint"], s["config"], s["device"])
 
-    def frames(self, log: DriveLog, prior: WindowIndex) -> list[FrameOutputs]:
-        import torch
+    def log_state(self, log: DriveLog, context: Any) -> Any:
+        """Per-log state handed to every `batch_vectors` call of one `frames` call (here none)."""
+        return None
 
+    def batch_vectors(self, poses: list, sensor, outputs: dict, context: Any, state: Any
+                      ) -> list[list[tuple[int, np.ndarray, float]]]:
+        """The vectors of one batch, (cls, pts (P, 2) ego metres, score) per frame: PriorMaskMap's own decoding
+        of `outputs` (sensor (B, 3, H, W) is there for sources that run a second network on it)."""
         from models.priormaskmap import postprocess
+
+        return postprocess(outputs, self.config.score_threshold)
+
+    def frames(self, log: DriveLog, prior: WindowIndex, context: Any = None) -> list[FrameOutputs]:
+        import torch
 
         cfg = self.config
         if cfg.torch_threads is not None:
@@ -239,6 +260,7 @@ class ModelFrameSource:
         if log.sensor.shape[1] != mcfg.sensor_channels:
             raise LogError(f"log {log.log_id}: {log.sensor.shape[1]} sensor channels, the network takes "
                            f"{mcfg.sensor_channels}")
+        state = self.log_state(log, context)
         out: list[FrameOutputs] = []
         for a in range(0, len(log), cfg.batch_size):
             idx = range(a, min(a + cfg.batch_size, len(log)))
@@ -251,7 +273,7 @@ class ModelFrameSource:
                 res = model(batch)
                 probs = res["pace_logits"].float().softmax(dim=1).cpu().numpy()  # (B, 3, H, W)
                 beta = res["beta"].float().cpu().numpy()[:, 0]  # (B, H, W)
-                dets = postprocess(res, cfg.score_threshold)
+                dets = self.batch_vectors(poses, batch["sensor"], res, context, state)
             for j, i in enumerate(idx):
                 out.append(FrameOutputs(
                     pose=poses[j], pace_probs=np.ascontiguousarray(probs[j], dtype=np.float32),
@@ -263,10 +285,19 @@ class ModelFrameSource:
 
 
 def make_source(kind: str, checkpoint: str | Path | None = None, seed: int = 0) -> FrameSource:
-    """A frame source by name: "model" (the checkpoint, default the shipped one) or "oracle"."""
+    """A frame source by name: "model" or "oracle".
+
+    For "model", `checkpoint` is a PriorMaskMap checkpoint (default the shipped one), or "pgmapnet" /
+    "pgmapnet:PATH": the shipped PriorMaskMap for PACE and PGMapNet (default models/weights/pgmapnet_tiny.pt)
+    for the vectors (changedet.pg_source.PGFrameSource)."""
+    from changedet.pg_source import PGFrameSource, parse_pg_spec
+
+    pg = parse_pg_spec(checkpoint)
     if kind == "model":
-        return ModelFrameSource(checkpoint)
+        return PGFrameSource(pg) if pg is not None else ModelFrameSource(checkpoint)
     if kind == "oracle":
+        if pg is not None:
+            raise ValueError(f"--model {checkpoint}: PGMapNet vectors need the model frame source (--frames model)")
         return OracleFrameSource(seed=seed)
     raise ValueError(f"unknown frame source {kind!r}; expected one of {', '.join(FRAME_SOURCES)}")
 
@@ -284,25 +315,25 @@ def process_log(prior: PriorSnapshot | WindowIndex | Any, log_dir: str | Path, s
                 ) -> TraversalEvidence:
     """Evidence of one drive log (pure: reads the log, writes nothing).
 
-    prior: a PriorSnapshot of the log's region, a WindowIndex, or an open MapStore (its region's current
-    prior is read). LogError for a defective log, FrameSourceError when the source cannot run,
+    prior: a PriorSnapshot of the log's region, a WindowIndex (no RegionContext: not for PGMapNet), or an open
+    MapStore (its region's current prior and context are read). LogError for a defective log, FrameSourceError when the source cannot run,
     ValueError when the log belongs to another region than the snapshot."""
     log_dir = Path(log_dir)
-    bounds = None
+    bounds, context = None, None
     if isinstance(prior, PriorSnapshot):
         bounds = prior.bounds(config.region_margin_m)
     log = read_log(log_dir, bounds)
     if isinstance(prior, PriorSnapshot):
         if log.meta.region != prior.region:
             raise ValueError(f"log {log.log_id} is for region {log.meta.region!r}, the prior is of {prior.region!r}")
-        index = prior.index
+        index, context = prior.index, prior.context
     elif isinstance(prior, WindowIndex):
         index = prior
     else:  # a MapStore
         snap = PriorSnapshot.from_store(prior, log.meta.region)
         log = read_log(log_dir, snap.bounds(config.region_margin_m))
-        index = snap.index
-    frames = source.frames(log, index)
+        index, context = snap.index, snap.context
+    frames = source.frames(log, index, context)
     return traversal_evidence(frames, evidence_config)
 
 

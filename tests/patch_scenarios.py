@@ -15,6 +15,7 @@ import pyarrow as pa
 import shapely
 from shapely.geometry import LineString, Polygon
 
+from changedet.decide import sync_changed_tiles
 from changedet.patches import _cells_of
 from mapstore import tiles
 from mapstore.crs import av2_city_region
@@ -95,8 +96,10 @@ def write_cells(store: MapStore, geom, traversals: int, rel: float, err: float, 
 
 def set_tile(store: MapStore, tile: int = TILE, state: str = "changed", posterior: float = 0.97,
              support: int = 3, when: datetime = NOW) -> None:
-    store.con.execute("INSERT OR REPLACE INTO tile_state VALUES (?, ?, ?, ?, ?, ?, ?)",
-                      [REGION, tile, state, posterior, support, when, when]).fetchall()
+    with store.transaction():  # a writer of tile_state keeps changed_tile_state in sync (changedet.decide)
+        store.con.execute("INSERT OR REPLACE INTO tile_state VALUES (?, ?, ?, ?, ?, ?, ?)",
+                          [REGION, tile, state, posterior, support, when, when]).fetchall()
+        sync_changed_tiles(store, REGION)
 
 
 def road_world(with_crosswalk: bool = True) -> list[tuple[int, object]]:
