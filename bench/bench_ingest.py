@@ -1,6 +1,7 @@
 """Benchmark: evidence ingestion (excluding the network), frames/s, beside the time to read the bytes once.
 
-    .venv/bin/python -m bench.bench_ingest [--traversals 8] [--frames 150] [--batch 1] [--seed 0] [--json]
+    .venv/bin/python -m bench.bench_ingest [--traversals 8] [--frames 150] [--batch 1] [--seed 0] [--repeats 1]
+                                           [--json]
 
 A hand-built 1 km road (two dividers, two boundaries, a crossing every 100 m, half of them gone
 in the true world) is driven `--traversals` times, `--frames` frames each (1.5 m apart, 10 Hz
@@ -65,6 +66,9 @@ def road(with_gone: bool) -> list[MapElement]:
     return els
 
 
+STAGES = ("read_once", "cells", "local_map", "store")
+
+
 class Clock:
     """Accumulates wall and CPU seconds per stage."""
 
@@ -99,16 +103,8 @@ def warm_up(d: Path, frames) -> float:
     return time.perf_counter() - t
 
 
-def main() -> None:
-    torch.set_num_threads(1)  # the 2 cores are shared; evidence uses one torch scatter per frame
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--traversals", type=int, default=8)
-    ap.add_argument("--frames", type=int, default=150, help="frames per traversal")
-    ap.add_argument("--batch", type=int, default=1, help="logs per ingest transaction")
-    ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--json", action="store_true")
-    args = ap.parse_args()
-
+def measure(args) -> dict:
+    """One run of the benchmark (module docstring); returns its figures."""
     rng = np.random.default_rng(args.seed)
     true_w, prior_w = WindowIndex(road(with_gone=False)), WindowIndex(road(with_gone=True))
     ecfg = EvidenceConfig()
@@ -147,37 +143,78 @@ def main() -> None:
     judged = {d.tile_id for d in decisions if d.votes >= DecisionConfig().min_traversals}
     scores = tile_scores({d.tile_id for d in decisions if d.state == "changed"}, truth & judged,
                          ignore | (truth - judged))
-
-    stages = ("read_once", "cells", "local_map", "store")
     for c in (clock.wall, clock.cpu):
         c["end_to_end"] = c["cells"] + c["local_map"] + c["store"]
-    res = {
+    return {
         "frames": n_frames, "traversals": args.traversals, "batch": args.batch,
         "cells_per_traversal": n_cells / args.traversals, "observations": n_obs,
-        "frames_per_s_wall": {k: n_frames / clock.wall[k] for k in stages + ("end_to_end",)},
-        "frames_per_s_cpu": {k: n_frames / clock.cpu[k] for k in stages + ("end_to_end",)},
+        "frames_per_s_wall": {k: n_frames / clock.wall[k] for k in STAGES + ("end_to_end",)},
+        "frames_per_s_cpu": {k: n_frames / clock.cpu[k] for k in STAGES + ("end_to_end",)},
         "ratio_end_to_end_over_read_wall": clock.wall["end_to_end"] / clock.wall["read_once"],
         "ratio_end_to_end_over_read_cpu": clock.cpu["end_to_end"] / clock.cpu["read_once"],
         "decide_s": clock.wall["decide"], "warm_up_s": t_warm,
         "bytes_per_frame": int(sum(a.nbytes for a in (frames[0].pace_probs, frames[0].observed,
                                                       frames[0].prior_occupied))),
         "tiles_decided": len(decisions), "tiles_changed": changed,
-        "tile_scores_judged": scores.to_dict(),
+        "tile_scores_judged": scores.to_dict(), "scores": scores,
     }
+
+
+def _median(runs: list[dict], *keys: str) -> float:
+    vals = []
+    for r in runs:
+        v = r
+        for k in keys:
+            v = v[k]
+        vals.append(v)
+    return float(np.median(vals))
+
+
+def main() -> None:
+    torch.set_num_threads(1)  # the 2 cores are shared; evidence uses one torch scatter per frame
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--traversals", type=int, default=8)
+    ap.add_argument("--frames", type=int, default=150, help="frames per traversal")
+    ap.add_argument("--batch", type=int, default=1, help="logs per ingest transaction")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--repeats", type=int, default=1, help="whole runs; the figures are their medians")
+    ap.add_argument("--json", action="store_true")
+    args = ap.parse_args()
+    if args.repeats < 1:
+        raise SystemExit("--repeats must be >= 1")
+
+    runs = [measure(args) for _ in range(args.repeats)]
+    res = dict(runs[-1])
+    scores = res.pop("scores")
+    for r in runs:
+        r.pop("scores")
+    for clock in ("frames_per_s_wall", "frames_per_s_cpu"):
+        res[clock] = {k: _median(runs, clock, k) for k in STAGES + ("end_to_end",)}
+    for k in ("ratio_end_to_end_over_read_wall", "ratio_end_to_end_over_read_cpu", "decide_s"):
+        res[k] = _median(runs, k)
+    res["repeats"] = args.repeats
+    res["runs"] = [{k: r[k] for k in ("frames_per_s_wall", "frames_per_s_cpu", "ratio_end_to_end_over_read_wall",
+                                      "ratio_end_to_end_over_read_cpu")} for r in runs]
     if args.json:
         print(json.dumps(res, indent=2))
         return
+    n_frames = res["frames"]
     print(f"{n_frames} frames ({args.traversals} traversals x {args.frames}), {res['bytes_per_frame'] / 1e3:.0f} kB "
-          f"a frame, {res['cells_per_traversal']:.0f} global cells a traversal, {args.batch} log(s) a transaction")
+          f"a frame, {res['cells_per_traversal']:.0f} global cells a traversal, {args.batch} log(s) a transaction"
+          + (f"; medians of {args.repeats} runs" if args.repeats > 1 else ""))
     print(f"  {'stage':11s} {'frames/s wall':>14s} {'frames/s CPU':>13s}")
-    for k in stages + ("end_to_end",):
+    for k in STAGES + ("end_to_end",):
         print(f"  {k:11s} {res['frames_per_s_wall'][k]:14.0f} {res['frames_per_s_cpu'][k]:13.0f}")
     print(f"  end to end / read once: {res['ratio_end_to_end_over_read_wall']:.1f}x wall, "
           f"{res['ratio_end_to_end_over_read_cpu']:.1f}x CPU")
+    if args.repeats > 1:
+        print("  per run, end to end frames/s wall / CPU (ratio CPU): " + ", ".join(
+            f"{r['frames_per_s_wall']['end_to_end']:.0f} / {r['frames_per_s_cpu']['end_to_end']:.0f} "
+            f"({r['ratio_end_to_end_over_read_cpu']:.1f}x)" for r in res["runs"]))
     print(f"  tiles judged by >= 3 traversals: precision {scores.precision:.2f} recall {scores.recall:.2f} "
           f"(tp {scores.tp}, fp {scores.fp}, fn {scores.fn})")
-    print(f"  decide {res['decide_s'] * 1e3:.1f} ms for {len(decisions)} tiles ({changed} changed); "
-          f"warm-up ingest {t_warm:.2f} s (once per process)")
+    print(f"  decide {res['decide_s'] * 1e3:.1f} ms for {res['tiles_decided']} tiles ({res['tiles_changed']} "
+          f"changed); warm-up ingest {res['warm_up_s']:.2f} s (once per process)")
 
 
 if __name__ == "__main__":

@@ -37,10 +37,10 @@ import shapely
 import torch
 from shapely.geometry import LineString, Polygon
 
-from changedet.frame_outputs import EMPTY, ERR, REL, FrameOutputs
+from changedet.frame_outputs import EMPTY, ERR, PROB_SUM_TOL, REL, FrameOutputs
 from mapstore import tiles
 from mapstore.window import ego_to_region
-from models.bev import DEFAULT_GRID, NUM_POINTS, BEVGrid, resample_polyline
+from models.bev import DEFAULT_GRID, NUM_CLASSES, NUM_POINTS, BEVGrid
 
 PED_CROSSING = 1  # mapstore.elements.PED_CROSSING (MapTR order)
 
@@ -117,29 +117,34 @@ class TraversalEvidence:
 
 # ---------------------------------------------------------------------------------------------
 # cell evidence
+#
+# Per frame, the 20,000 BEV samples are carried to their global cells and scatter-added (all three
+# PACE channels in one `torch.index_add_`) into a float32 accumulator over the chunk's cell box;
+# each chunk's sums then go, in float64, into one dense block per touched tile (`_TileBlocks`),
+# whose flat index is the in-tile cell, so the traversal's rows come out sorted by
+# (tile_id, cell) without a sort. Every frame is handled while its arrays are in cache
+# (validation, index, scatter) in small reused buffers (a chunk-wide (16, 200, 100) int64 index
+# was 2.6 MB and went through memory). The rows are bit-identical to those of the earlier version
+# that merged the chunks' sparse sums with np.unique and a lexsort (checked on the benchmark's
+# traversals); tests/test_evidence_fast.py compares them with a per-sample float64 reference.
+
+_F32_EXACT_INT = 1 << 24  # float32 holds every integer below 2**24 exactly: bound on a chunk box's index
+_CHANNELS = 5  # per cell of a tile block: sum P(rel), sum P(err), sum P(empty), samples, prior samples
+_N, _PRIOR = 3, 4  # channels of the samples and of the samples on the prior raster
 
 
-@dataclass
-class _CellSums:
-    gx: np.ndarray  # (K,) int64 global cell column
-    gy: np.ndarray  # (K,) int64 global cell row
-    n: np.ndarray  # (K,) float64 samples
-    rel: np.ndarray  # (K,) float64
-    err: np.ndarray  # (K,) float64
-    empty: np.ndarray  # (K,) float64
-    prior: np.ndarray  # (K,) float64 samples on the prior raster
+def _lattice(pose: np.ndarray, grid: BEVGrid, margin: float
+             ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, int, int]:
+    """Separable global-cell coordinates of the BEV cell centres of a run of frames.
 
-
-def _global_cells(pose: np.ndarray, grid: BEVGrid, margin: float) -> tuple[np.ndarray, np.ndarray, int, int]:
-    """Global 0.5 m cell of every BEV cell centre of a run of frames, relative to an origin cell.
-
-    pose: (C, 3). Returns ix, iy: (C, H*W) int64 >= 0 and the origin (x0, y0) in global cells, so
-    the global cell is (ix + x0, iy + y0) = floor(x / CELL_SIZE), floor(y / CELL_SIZE). The BEV
-    lattice is separable (ex = x_max - (r + 0.5) res, ey = y_max - (c + 0.5) res), so the rigid
-    transform of the whole grid is a per-row plus a per-column term: one broadcast add. The sum is
-    formed in float64 relative to the origin (values of a few hundred cells) and only then rounded
-    to float32, so flooring stays exact to ~1e-5 cells; the origin lies `margin` cells below every
-    point, so truncation by the int cast is the floor.
+    pose: (C, 3). The BEV lattice is separable (ex = x_max - (r + 0.5) res, ey = y_max - (c + 0.5)
+    res), so the rigid transform of the whole grid is a per-row plus a per-column term. Returns
+    row_x, row_y: (C, H) and col_x, col_y: (C, W) float32 in global cells relative to the origin
+    cell (x0, y0), which lies `margin` cells below every point: the global cell of BEV cell (r, c)
+    of frame k is (trunc(row_x[k, r] + col_x[k, c]) + x0, trunc(row_y[k, r] + col_y[k, c]) + y0)
+    with the sums in float32 (truncation is the floor there). The terms are formed in float64
+    relative to the origin (values of a few hundred cells) and only then rounded to float32, so
+    flooring stays exact to ~1e-5 cells.
     """
     inv = 1.0 / tiles.CELL_SIZE
     ex = grid.x_max - (np.arange(grid.rows) + 0.5) * grid.res  # (H,)
@@ -150,99 +155,200 @@ def _global_cells(pose: np.ndarray, grid: BEVGrid, margin: float) -> tuple[np.nd
     row_x = ((pose[:, 0:1] + c * ex) * inv - x0).astype(np.float32)  # (C, H)
     row_y = ((pose[:, 1:2] + s * ex) * inv - y0).astype(np.float32)
     col_x, col_y = ((-s * ey) * inv).astype(np.float32), ((c * ey) * inv).astype(np.float32)  # (C, W)
-    n, h, w = len(pose), grid.rows, grid.cols
-    ix = np.empty((n, h, w), dtype=np.int64)  # int64: what bincount and torch's fast index_add_ take
-    iy = np.empty((n, h, w), dtype=np.int64)
-    np.add(row_x[:, :, None], col_x[:, None, :], out=ix, casting="unsafe")  # add and truncate in one pass
-    np.add(row_y[:, :, None], col_y[:, None, :], out=iy, casting="unsafe")
-    return ix.reshape(n, -1), iy.reshape(n, -1), x0, y0
+    return row_x, row_y, col_x, col_y, x0, y0
 
 
-def _chunk_sums(frames: Sequence[FrameOutputs], grid: BEVGrid, cfg: EvidenceConfig) -> list[_CellSums]:
-    """Sums per global cell of a run of frames, accumulated densely over the run's cell box."""
-    pose = np.array([f.pose for f in frames], dtype=np.float64)  # (C, 3)
+def _box_range(row: np.ndarray, col: np.ndarray) -> tuple[int, int]:
+    """Smallest and largest trunc(row[k, r] + col[k, c]) over all samples (row: (C, H), col: (C, W)).
+
+    Rounded float32 addition is monotone in each operand, so the extremes are the sums of the
+    extreme terms: exactly the minimum and maximum over all samples, without forming them.
+    """
+    return int((row.min(axis=1) + col.min(axis=1)).min()), int((row.max(axis=1) + col.max(axis=1)).max())
+
+
+def _frame_ok(f: FrameOutputs, total: np.ndarray) -> bool:
+    """True only when `f.validate()` passes, in fewer Python steps (poses are checked per chunk).
+
+    The same value checks as `FrameOutputs.validate` (written so that NaN fails), the vectors'
+    points checked for finiteness in one call; anything unusual (other array types, a pace_probs
+    that is not float32) answers False and goes to `f.validate`, which names the problem.
+    total: (H, W) float32 scratch for the channel sum.
+    """
+    p, obs, prior, tol = f.pace_probs, f.observed, f.prior_occupied, PROB_SUM_TOL
+    if not (type(p) is np.ndarray and p.dtype == np.float32 and p.shape == (3, *total.shape)
+            and type(obs) is np.ndarray and obs.dtype == np.bool_ and obs.shape == total.shape
+            and type(prior) is np.ndarray and prior.dtype == np.bool_ and prior.shape == total.shape
+            and (f.beta is None or (type(f.beta) is np.ndarray and f.beta.shape == total.shape))):
+        return False
+    if not p.min() >= -tol:
+        return False
+    np.add(p[0], p[1], out=total)
+    total += p[2]  # the same float32 sum, in the same order, as validate's
+    if not (total.min() >= 1.0 - tol and total.max() <= 1.0 + tol):
+        return False
+    pts = []
+    for v in f.vectors:
+        a = v.pts
+        if not (type(a) is np.ndarray and a.ndim == 2 and a.shape[1] == 2 and len(a) >= 2 and a.dtype.kind == "f"
+                and type(v.cls) is int and 0 <= v.cls < NUM_CLASSES):
+            return False
+        pts.append(a)
+    return not pts or bool(np.isfinite(np.concatenate(pts)).all())
+
+
+class _TileBlocks:
+    """A traversal's sums: one dense (5, 100, 100) float64 block per touched tile.
+
+    Channels [sum P(rel), sum P(err), sum P(empty), samples, prior samples]; block rows are the
+    in-tile cell rows (along +y), columns the cell columns (along +x), so a block's flat index is
+    `cell`. Chunk sums are added in chunk order, so every cell's float64 sum is the same sequence
+    of additions as a sparse merge of the chunks (absent chunks add exact zeros).
+    """
+
+    def __init__(self) -> None:
+        self.blocks: dict[tuple[int, int], np.ndarray] = {}  # (tx, ty) -> (5, 100, 100)
+
+    def add(self, box: np.ndarray, x0: int, y0: int) -> None:
+        """box: (5, sy, sx) chunk sums; box[:, 0, 0] belongs to global cell (x0, y0)."""
+        cpt = tiles.CELLS_PER_TILE
+        _, sy, sx = box.shape
+        for ty in range(y0 // cpt, (y0 + sy - 1) // cpt + 1):
+            r0, r1 = max(y0, ty * cpt), min(y0 + sy, (ty + 1) * cpt)
+            for tx in range(x0 // cpt, (x0 + sx - 1) // cpt + 1):
+                c0, c1 = max(x0, tx * cpt), min(x0 + sx, (tx + 1) * cpt)
+                part = box[:, r0 - y0:r1 - y0, c0 - x0:c1 - x0]
+                blk = self.blocks.get((tx, ty))
+                if blk is None:
+                    if not part[_N].any():
+                        continue  # a corner of the box no sample reached
+                    blk = self.blocks[(tx, ty)] = np.zeros((_CHANNELS, cpt, cpt))
+                blk[:, r0 - ty * cpt:r1 - ty * cpt, c0 - tx * cpt:c1 - tx * cpt] += part
+
+    def rows(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Observed cells sorted by (tile_id, cell): tile_ids (T,), counts (T,), cell (N,) int64, sums (5, N)."""
+        keys, counts, cells, sums = [], [], [], []
+        for key in sorted(self.blocks):  # tile ids sort by (tx, ty)
+            b = self.blocks[key].reshape(_CHANNELS, -1)  # (5, 10000)
+            nz = np.flatnonzero(b[_N] > 0)
+            if len(nz):
+                keys.append(key)
+                counts.append(len(nz))
+                cells.append(nz)
+                sums.append(b[:, nz])
+        if not keys:
+            return np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros((_CHANNELS, 0))
+        k = np.array(keys, dtype=np.int64)  # (T, 2)
+        return (tiles.tile_id(k[:, 0], k[:, 1]), np.array(counts), np.concatenate(cells),
+                np.concatenate(sums, axis=1))
+
+
+def _chunk_poses(frames: Sequence[FrameOutputs], first: int, cfg: EvidenceConfig) -> np.ndarray:
+    """(C, 3) float64 poses of a chunk; a bad one raises the frame's own validation error (in frame order)."""
+    try:
+        pose = np.array([f.pose for f in frames], dtype=np.float64)
+        ok = pose.shape == (len(frames), 3) and bool(np.isfinite(pose).all())
+    except (TypeError, ValueError):
+        ok = False
+    if not ok:
+        if cfg.validate_frames:
+            for k, f in enumerate(frames):
+                f.validate(f"frame {first + k}")  # raises at the first bad frame
+        raise ValueError(f"frames {first}..{first + len(frames) - 1}: every pose must be three finite numbers")
+    return pose
+
+
+def _chunk_into(frames: Sequence[FrameOutputs], first: int, grid: BEVGrid, cfg: EvidenceConfig,
+                out: _TileBlocks) -> None:
+    """Add the sums of a run of frames (frame indices first, first + 1, ...) to `out`."""
+    pose = _chunk_poses(frames, first, cfg)  # (C, 3)
     reach = np.hypot(grid.x_max, grid.y_max) / tiles.CELL_SIZE + 2  # cells from the pose to a grid corner
-    ix, iy, x0, y0 = _global_cells(pose, grid, reach)  # (C, H*W) int64
-    sx, sy = int(ix.max()) + 1, int(iy.max()) + 1
-    if sx * sy > cfg.max_dense_cells and len(frames) > 1:
-        half = len(frames) // 2
-        return _chunk_sums(frames[:half], grid, cfg) + _chunk_sums(frames[half:], grid, cfg)
-    lin = ix  # (C, H*W) dense index into the run's (sx, sy) box
-    lin *= sy
-    lin += iy
+    row_x, row_y, col_x, col_y, x0, y0 = _lattice(pose, grid, reach)
+    (mx, hx), (my, hy) = _box_range(row_x, col_x), _box_range(row_y, col_y)
+    sx, sy = hx - mx + 1, hy - my + 1  # the chunk's box: global cells [x0 + mx, x0 + hx] x [y0 + my, y0 + hy]
     size = sx * sy
+    exact = (hy + 1) * sx < _F32_EXACT_INT  # iy * sx + ix is formed in float32 before the offset is removed
+    if (size > cfg.max_dense_cells or not exact) and len(frames) > 1:
+        half = len(frames) // 2
+        _chunk_into(frames[:half], first, grid, cfg, out)
+        _chunk_into(frames[half:], first + half, grid, cfg, out)
+        return
+    if not exact:
+        raise ValueError(f"frame {first}: the BEV grid covers more global cells than a float32 index holds "
+                         f"exactly ({_F32_EXACT_INT})")
+    h, w = grid.rows, grid.cols
+    fx = np.empty((h, w), np.float32)  # per-frame buffers, reused: a frame's 20,000 samples stay in cache
+    fy = np.empty((h, w), np.float32)
+    lin = np.empty(h * w, np.int64)  # int64: torch's fast index_add_ path (int32 takes a ~30x slower one)
+    lin2 = lin.reshape(h, w)
+    fsx, off = np.float32(sx), np.float32(my * sx + mx)
     # one scatter-add of all three PACE channels per frame; their sum is the sample count (the
     # probabilities sum to 1 within PROB_SUM_TOL), which saves a separate count pass
     acc = torch.zeros((3, size), dtype=torch.float32)  # float32 sums of <= ~1e3 terms: 1e-4 relative, ample
+    lin_t = torch.from_numpy(lin)  # shares `lin`
     idx_prior = []
-    for k, f in enumerate(frames):  # per frame: 20,000 samples stay in cache
-        li = lin[k]
+    for k, f in enumerate(frames):
+        if cfg.validate_frames and not _frame_ok(f, fx):
+            f.validate(f"frame {first + k}")  # raises, naming the frame and the problem
+        np.add(row_x[k, :, None], col_x[k, None, :], out=fx)  # (H, W) float32 sums of the separable terms
+        np.trunc(fx, out=fx)  # ix (>= 0: truncation is the floor)
+        np.add(row_y[k, :, None], col_y[k, None, :], out=fy)
+        np.trunc(fy, out=fy)  # iy
+        fy *= fsx
+        fy += fx  # iy * sx + ix: integers below 2**24, exact in float32
+        fy -= off
+        np.copyto(lin2, fy, casting="unsafe")  # (H*W,) dense index into the chunk's (sy, sx) box
         src = f.pace_probs.reshape(3, -1)  # (3, H*W) view: [reliable, erroneous, empty]
+        if src.dtype != np.float32:
+            src = src.astype(np.float32)
         prior = f.prior_occupied.ravel()
         obs = f.observed.ravel()
-        if not obs.all():
-            li, src, prior = li[obs], np.ascontiguousarray(src[:, obs]), prior[obs]
-        acc.index_add_(1, torch.from_numpy(li), torch.from_numpy(src))
-        idx_prior.append(li[prior])
-    sums = acc.numpy().astype(np.float64)  # (3, size)
-    mass = sums.sum(axis=0)  # (size,) = samples, up to rounding
-    nz = np.flatnonzero(mass > 0.5)
-    n_prior = np.bincount(np.concatenate(idx_prior), minlength=size)[nz]
-    gx, gy = np.divmod(nz, sy)
-    return [_CellSums(gx=gx + x0, gy=gy + y0, n=np.rint(mass[nz]), rel=sums[REL, nz], err=sums[ERR, nz],
-                      empty=sums[EMPTY, nz], prior=n_prior.astype(np.float64))]
-
-
-def _merge_sums(parts: list[_CellSums]) -> _CellSums:
-    """Combine chunk sums that may share cells (sums combine exactly)."""
-    if len(parts) == 1:
-        return parts[0]
-    gx = np.concatenate([p.gx for p in parts])
-    gy = np.concatenate([p.gy for p in parts])
-    x0, y0 = gx.min(), gy.min()
-    sy = gy.max() - y0 + 1
-    key = (gx - x0) * sy + (gy - y0)
-    uniq, inv = np.unique(key, return_inverse=True)
-    k = len(uniq)
-
-    def agg(name: str) -> np.ndarray:
-        return np.bincount(inv, weights=np.concatenate([getattr(p, name) for p in parts]), minlength=k)
-
-    ix, iy = np.divmod(uniq, sy)
-    return _CellSums(gx=ix + x0, gy=iy + y0, n=agg("n"), rel=agg("rel"), err=agg("err"), empty=agg("empty"),
-                     prior=agg("prior"))
+        if obs.all():
+            acc.index_add_(1, lin_t, torch.from_numpy(src))
+            idx_prior.append(lin.compress(prior))  # a copy: `lin` is overwritten by the next frame
+        else:
+            li = lin[obs]
+            acc.index_add_(1, torch.from_numpy(li), torch.from_numpy(np.ascontiguousarray(src[:, obs])))
+            idx_prior.append(li.compress(prior[obs]))
+    box = np.empty((_CHANNELS, size))  # (5, size) float64 chunk sums
+    np.copyto(box[:3], acc.numpy())  # float32 -> float64
+    mass = box[REL] + box[ERR]
+    mass += box[EMPTY]  # (size,) = samples, up to rounding (the order of sums.sum(axis=0))
+    np.rint(mass, out=box[_N])
+    box[_PRIOR] = np.bincount(np.concatenate(idx_prior), minlength=size)
+    if not cfg.validate_frames:
+        # only cells this chunk saw (mass > 0.5) count; validated probabilities give every seen
+        # cell a mass >= 1 - PROB_SUM_TOL and leave unseen cells at exact zeros, so this is a no-op then
+        box[:, ~(mass > 0.5)] = 0.0
+    out.add(box.reshape(_CHANNELS, sy, sx), x0 + mx, y0 + my)
 
 
 def cell_evidence(frames: Sequence[FrameOutputs], config: EvidenceConfig = EvidenceConfig(),
                   grid: BEVGrid = DEFAULT_GRID) -> TraversalEvidence:
-    """Cell evidence and tile summaries of one traversal (no local map; see `traversal_evidence`)."""
+    """Cell evidence and tile summaries of one traversal (no local map; see `traversal_evidence`).
+
+    With `validate_frames`, every frame is checked (`FrameOutputs.validate`) and the first bad one
+    raises its ValueError naming "frame i"; nothing is returned then.
+    """
     cfg = config
-    if cfg.validate_frames:
-        for i, f in enumerate(frames):
-            f.validate(f"frame {i}")
-    parts: list[_CellSums] = []
+    blocks = _TileBlocks()
     for i in range(0, len(frames), cfg.chunk_frames):
-        parts += _chunk_sums(frames[i:i + cfg.chunk_frames], grid, cfg)
-    if not parts:
+        _chunk_into(frames[i:i + cfg.chunk_frames], i, grid, cfg, blocks)
+    tile_ids, counts, cell, s = blocks.rows()
+    if len(cell) == 0:
         return _empty_evidence(len(frames))
-    m = _merge_sums(parts)
-    cpt = tiles.CELLS_PER_TILE
-    tx, ty = np.floor_divide(m.gx, cpt), np.floor_divide(m.gy, cpt)
-    tid = tiles.tile_id(tx, ty)  # (K,) int64
-    cell = ((m.gy - ty * cpt) * cpt + (m.gx - tx * cpt)).astype(np.int32)
-    order = np.lexsort((cell, tid))
-    tid, cell = tid[order], cell[order]
-    n = m.n[order]
-    mass = m.rel[order] + m.err[order] + m.empty[order]  # = n up to float rounding
-    mean_rel = m.rel[order] / mass
-    mean_err = m.err[order] / mass
-    mean_empty = m.empty[order] / mass
-    prior_occ = m.prior[order] / n >= cfg.prior_min_share
+    tid = np.repeat(tile_ids, counts)  # (K,) int64
+    start = np.concatenate([[0], np.cumsum(counts)[:-1]])  # (T,) first row of each tile
+    rel, err, empty, n = s[REL], s[ERR], s[EMPTY], s[_N]
+    mass = rel + err + empty  # = n up to float rounding
+    mean_rel = rel / mass
+    mean_err = err / mass
+    mean_empty = empty / mass
+    prior_occ = s[_PRIOR] / n >= cfg.prior_min_share
     occupied = (prior_occ | (mean_rel + mean_err >= cfg.occupied_min_mass)) & (n >= cfg.occupied_min_samples)
     err_dom = mean_err >= cfg.err_dominance * mean_rel  # each occupied cell adds one class's mass (module doc)
-    tile_ids, start, counts = np.unique(tid, return_index=True, return_counts=True)
     return TraversalEvidence(
-        frames=len(frames), tile_id=tid, cell=cell,
+        frames=len(frames), tile_id=tid, cell=cell.astype(np.int32),
         mean_rel=mean_rel.astype(np.float32), mean_err=mean_err.astype(np.float32),
         mean_empty=mean_empty.astype(np.float32), prior_occupied=prior_occ, samples=n.astype(np.int32),
         tile_ids=tile_ids, tile_cells_observed=counts.astype(np.int32),
@@ -284,16 +390,49 @@ class _Track:
         return np.array(self.box)
 
 
+def _resample(pts: np.ndarray, seg: np.ndarray, n: int) -> np.ndarray:
+    """(P, 2) polyline with segment lengths seg (P - 1,) -> (n >= 2, 2) points equally spaced by arc length.
+
+    The arithmetic of `models.bev.resample_polyline` (and of `np.linspace` inside it), in fewer
+    numpy calls: the result is identical, bit for bit.
+    """
+    s = np.empty(len(pts))  # (P,) arc length at each point
+    s[0] = 0.0
+    np.cumsum(seg, out=s[1:])
+    if s[-1] <= 0:
+        return np.repeat(pts[:1], n, axis=0)
+    step = s[-1] / (n - 1)
+    if step == 0:  # a denormal length: np.linspace's own special case
+        t = np.linspace(0.0, s[-1], n)
+    else:
+        t = np.arange(n, dtype=np.float64) * step
+        t[-1] = s[-1]
+    out = np.empty((n, 2))
+    out[:, 0] = np.interp(t, s, pts[:, 0])
+    out[:, 1] = np.interp(t, s, pts[:, 1])
+    return out
+
+
+def _seg_lengths(pts: np.ndarray) -> np.ndarray:
+    """(P, 2) -> (P - 1,) segment lengths (as np.linalg.norm of np.diff computes them)."""
+    d = pts[1:] - pts[:-1]
+    return np.sqrt(d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1])
+
+
 def _densify(pts: np.ndarray, spacing: float) -> np.ndarray:
     """(P, 2) polyline -> (M, 2) equally spaced points about `spacing` apart (ends kept)."""
-    length = float(np.linalg.norm(np.diff(pts, axis=0), axis=1).sum())
-    return resample_polyline(pts, max(2, int(np.ceil(length / spacing)) + 1))
+    pts = np.asarray(pts, dtype=np.float64)
+    seg = _seg_lengths(pts)
+    return _resample(pts, seg, max(2, int(np.ceil(float(seg.sum()) / spacing)) + 1))
 
 
 def _closed_ring(pts: np.ndarray, n: int = NUM_POINTS) -> np.ndarray:
     """(P, 2) outline (closed or not) -> (n, 2) distinct points equally spaced along the closed ring, CCW."""
-    ring = pts if np.allclose(pts[0], pts[-1]) else np.vstack([pts, pts[:1]])
-    r = resample_polyline(ring, n + 1)[:-1]
+    pts = np.asarray(pts, dtype=np.float64)
+    a, b = pts[0], pts[-1]
+    closed = bool(np.all(np.abs(a - b) <= 1e-8 + 1e-5 * np.abs(b)))  # np.allclose(a, b) for finite points
+    ring = pts if closed else np.vstack([pts, pts[:1]])
+    r = _resample(ring, _seg_lengths(ring), n + 1)[:-1]
     area2 = np.sum(r[:, 0] * np.roll(r[:, 1], -1) - np.roll(r[:, 0], -1) * r[:, 1])
     return r if area2 >= 0 else r[::-1].copy()
 
@@ -443,7 +582,8 @@ def _crossing_outline(members: list[np.ndarray], cfg: EvidenceConfig) -> np.ndar
     keep = [m for m, a in zip(members, areas) if a >= cfg.polygon_complete_share * areas.max()]
     aligned = []
     for m in keep:
-        shifts = np.stack([np.roll(m, -s, axis=0) for s in range(len(m))])  # (n, n, 2)
+        n = len(m)
+        shifts = m[(np.arange(n)[:, None] + np.arange(n)[None, :]) % n]  # (n, n, 2): shifts[s] = np.roll(m, -s, 0)
         cost = ((shifts - ref[None]) ** 2).sum(axis=(1, 2))
         aligned.append(shifts[int(cost.argmin())])
     return np.mean(aligned, axis=0)

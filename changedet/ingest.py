@@ -5,8 +5,9 @@ row in the log registry (`logs`), so a crash leaves all of a log's evidence or n
 rerun skips logs already registered (DESIGN.md, "Storage"). Deltas are registered with DuckDB
 as Arrow tables (zero-copy from numpy) and merged with set-based SQL from `sql/queries/`:
 
-* `cell_evidence`: GROUP BY (tile_id, cell) first, then MERGE (an upsert, like INSERT ... ON CONFLICT) adding
-  traversals (+1 per log) and the per-traversal means to the sums;
+* `cell_evidence`: grouped to unique (tile_id, cell) keys in numpy (`_cells_table`), GROUP BY'd
+  again in SQL, then MERGE (an upsert, like INSERT ... ON CONFLICT) adding traversals (+1 per
+  log) and the per-traversal means to the sums;
 * `tile_traversals`: one row per (tile, log);
 * `observations`: the traversal's local-map vectors as WKB plus bounding box.
 
@@ -27,6 +28,7 @@ import shapely
 import sql as sql_files
 from changedet.evidence import TraversalEvidence
 from changedet.logs import check_log_id
+from mapstore.tiles import CELLS_IN_TILE
 
 
 @dataclass(frozen=True)
@@ -53,17 +55,51 @@ def _utc_naive(t: datetime) -> datetime:
 
 
 def _cells_table(batch: list[tuple[str, TraversalEvidence, IngestMeta]]) -> pa.Table:
+    """The batch's cell rows grouped to unique (tile_id, cell) keys, sorted by them.
+
+    Grouping here (a bincount over a dense key: rank of the tile among the batch's tiles x 10,000
+    + cell) hands DuckDB ~2.4x fewer rows when several logs saw the same cells; the SQL still
+    GROUPs BY the key (DESIGN.md, "Upserts"), which is then a no-op. Sums are float64 of the
+    float32 means, added in log order; `traversals` counts the rows of a key (one per log for
+    well-formed evidence) and `last_seen` is the latest observed_at among them.
+    """
     ev = [e for _, e, _ in batch]
-    seen = np.concatenate([np.full(e.cells, np.datetime64(_utc_naive(m.observed_at), "us"))
-                           for _, e, m in batch])
+    tid = np.concatenate([e.tile_id for e in ev]).astype(np.int64)  # (R,)
+    cell = np.concatenate([e.cell for e in ev]).astype(np.int64)
+    if len(tid) == 0:
+        return pa.table({"tile_id": pa.array([], pa.int64()), "cell": pa.array([], pa.int32()),
+                         "traversals": pa.array([], pa.int32()), "mean_rel": pa.array([], pa.float64()),
+                         "mean_err": pa.array([], pa.float64()), "mean_empty": pa.array([], pa.float64()),
+                         "last_seen": pa.array([], pa.timestamp("us"))})
+    if np.any(cell < 0) or np.any(cell >= CELLS_IN_TILE):
+        raise ValueError(f"cell evidence has a cell index outside [0, {CELLS_IN_TILE})")
+    heads = tid[np.flatnonzero(np.diff(tid, prepend=tid[0] - 1))]  # first row of each run (rows come sorted)
+    uniq = np.unique(heads)  # (T,) the batch's tiles, sorted
+    key = np.searchsorted(uniq, tid) * CELLS_IN_TILE + cell  # (R,) dense, ordered like (tile_id, cell)
+    size = len(uniq) * CELLS_IN_TILE
+    count = np.bincount(key, minlength=size)
+    nz = np.flatnonzero(count)  # (K,) sorted unique keys
+
+    def total(name: str) -> np.ndarray:
+        return np.bincount(key, weights=np.concatenate([getattr(e, name) for e in ev]), minlength=size)[nz]
+
+    seen = np.zeros(size, dtype=np.int64)  # microseconds since the epoch; the latest log wins
+    off = 0
+    times = [np.datetime64(_utc_naive(m.observed_at), "us").astype(np.int64) for _, _, m in batch]
+    spans = []
+    for e, t in zip(ev, times):
+        spans.append((t, off, off + e.cells))
+        off += e.cells
+    for t, a, b in sorted(spans):  # ascending time: a later log overwrites an earlier one's stamp
+        seen[key[a:b]] = t
     return pa.table({
-        "tile_id": np.concatenate([e.tile_id for e in ev]).astype(np.int64),
-        "cell": np.concatenate([e.cell for e in ev]).astype(np.int32),
-        "traversals": np.ones(sum(e.cells for e in ev), dtype=np.int32),  # each log counts once per cell
-        "mean_rel": np.concatenate([e.mean_rel for e in ev]).astype(np.float64),
-        "mean_err": np.concatenate([e.mean_err for e in ev]).astype(np.float64),
-        "mean_empty": np.concatenate([e.mean_empty for e in ev]).astype(np.float64),
-        "last_seen": pa.array(seen, type=pa.timestamp("us")),
+        "tile_id": uniq[nz // CELLS_IN_TILE],
+        "cell": (nz % CELLS_IN_TILE).astype(np.int32),
+        "traversals": count[nz].astype(np.int32),
+        "mean_rel": total("mean_rel"),
+        "mean_err": total("mean_err"),
+        "mean_empty": total("mean_empty"),
+        "last_seen": pa.array(seen[nz].astype("datetime64[us]"), type=pa.timestamp("us")),
     })
 
 
