@@ -613,6 +613,8 @@ def bench_changes_cmd(
     seed: int = typer.Option(0, "--seed"),
     frames: str = typer.Option("oracle", "--frames", help="Frame source: oracle or model."),
     checkpoint: Optional[Path] = typer.Option(None, "--checkpoint", help="Model checkpoint (default: the shipped one)."),
+    vectors: str = typer.Option("priormaskmap", "--vectors", help="With --frames model, the network whose vectors "
+                                "build patches: priormaskmap or pgmapnet[:PATH] (PACE stays PriorMaskMap's)."),
     random_drives: int = typer.Option(2, "--random-drives", help="Random routes per night (false-alarm control)."),
     keep: Optional[Path] = typer.Option(None, "--keep", help="Keep the store, logs and truth in this folder."),
     as_json: bool = typer.Option(False, "--json"),
@@ -629,7 +631,7 @@ def bench_changes_cmd(
     try:
         res = run_change_benchmark(map_paths if len(map_paths) > 1 else map_paths[0], changes, traversals, seed,
                                    frames, ChangeBenchConfig(random_drives_per_night=random_drives),
-                                   checkpoint=checkpoint, workdir=keep)
+                                   checkpoint=checkpoint, workdir=keep, vectors=vectors)
     except (ValueError, FileNotFoundError, FrameSourceError) as e:
         fail(str(e))
     if as_json:
@@ -645,7 +647,8 @@ def bench_changes_cmd(
         typer.echo(f"changed-area mAP copy-prior {q['copy_prior_mAP_present']:.3f} -> updated "
                    f"{q['updated_mAP_present']:.3f} ({q['gain_points_present']:+.1f} points, {q['windows']} windows)")
     if g["n"]:
-        typer.echo(f"patch geometry error: median {g['median_m']:.3f} m, p90 {g['p90_m']:.3f} m ({g['n']} ops)")
+        typer.echo(f"patch geometry error ({res['vectors']} vectors): median {g['median_m']:.3f} m, "
+                   f"p90 {g['p90_m']:.3f} m ({g['n']} ops)")
     for name, r in res["targets"].items():
         verdict = "n/a" if r["met"] is None else ("met" if r["met"] else "NOT met")
         typer.echo(f"  target {name}: {r['value']} {r['target']} -> {verdict}")
@@ -768,11 +771,15 @@ def run_cmd(db: Path = typer.Option(..., "--db", help="DuckDB store (the flow is
             workers: Optional[int] = typer.Option(None, "--workers", help="Parallel workers (threads / processes)."),
             address: Optional[str] = typer.Option(None, "--address", help="Existing Dask scheduler / Ray cluster."),
             auto_apply: bool = typer.Option(False, "--auto-apply", help="Apply approved patches as map versions."),
-            model: Optional[Path] = typer.Option(None, "--model", help="Checkpoint (default: the shipped "
-                                                 "models/weights/priormaskmap_tiny.pt)."),
+            model: Optional[str] = typer.Option(None, "--model", help="PriorMaskMap checkpoint (default: the shipped "
+                                                "models/weights/priormaskmap_tiny.pt), or pgmapnet[:PATH]: PGMapNet "
+                                                "(default models/weights/pgmapnet_tiny.pt) gives the vectors that "
+                                                "build patches, PACE decisions still from PriorMaskMap."),
             frames: str = typer.Option("model", "--frames", help="Frame source: model or oracle (simulated logs)."),
             out: Optional[Path] = typer.Option(None, "--out", help="Report and GeoJSON folder (default data/runs/<time>)."),
             seed: int = typer.Option(0, "--seed", help="Seed of the oracle's noise."),
+            wait_s: Optional[float] = typer.Option(None, "--wait", help="Seconds to wait while another process "
+                                                   "holds the store (default: fail at once naming the writer)."),
             verbose: bool = typer.Option(False, "--verbose", help="Show Prefect's own logs."),
             as_json: bool = typer.Option(False, "--json", help="Print the run report as JSON.")) -> None:
     """Run the nightly flow once by hand: process new logs, decide, patch, vet (and apply), report."""
@@ -788,7 +795,7 @@ def run_cmd(db: Path = typer.Option(..., "--db", help="DuckDB store (the flow is
         fail(f"no store at {db} (create it with `changedet init --db {db}` and import a map)")
     try:
         report = run_nightly(db, logs, runner=runner, workers=workers, address=address, auto_apply=auto_apply,
-                             frames=frames, model=model, out=out, seed=seed)
+                             frames=frames, model=model, out=out, seed=seed, wait_s=wait_s)
     except (FrameSourceError, RunnerError, StoreError, ValueError) as e:
         fail(str(e))
     if as_json:

@@ -67,6 +67,8 @@ class InferConfig:
 
 class FrameSource(Protocol):
     name: str
+    vectors: str  # which network (or "oracle") gives the frame vectors; recorded in the night's report
+    needs_context: bool  # frames() reads a RegionContext (SD map, memory) from the PriorSnapshot
 
     def frames(self, log: DriveLog, prior: WindowIndex, context: Any = None) -> list[FrameOutputs]: ...
 
@@ -131,6 +133,8 @@ class OracleFrameSource:
     """`changedet.oracle.OracleFrameSource` driven by the ground truth beside each log."""
 
     name = "oracle"
+    vectors = "oracle"
+    needs_context = False
 
     def __init__(self, config=None, seed: int = 0):
         from changedet.oracle import OracleConfig
@@ -213,6 +217,8 @@ class ModelFrameSource:
     """The PriorMaskMap network as a frame source (CPU by default); the checkpoint loads on first use."""
 
     name = "model"
+    vectors = "priormaskmap"
+    needs_context = False
 
     def __init__(self, checkpoint: str | Path | None = None, config: InferConfig = InferConfig(),
                  device: str = "cpu"):

@@ -6,6 +6,9 @@
     merge_results   the single writer: each log's evidence with its registry row in one transaction
                     (changedet.ingest), in log-id order so every runner leaves the same store;
                     quarantined logs registered with their reason
+    stream_merge    the same, streamed: logs are started at most `window` ahead of the merge front and
+                    each is merged (and dropped) as soon as it and every earlier log have finished, so
+                    the writer holds at most `window` logs' results whatever the size of the night
     regions_to_update  the regions with new (or, after a crash, undecided) evidence
     update_region   decisions (changedet.decide), candidate patches (changedet.patches), vetting
                     (changedet.vet), and with auto-apply the approved patches applied as map versions
@@ -22,8 +25,11 @@ from __future__ import annotations
 import hashlib
 import json
 import time
+from collections import deque
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from datetime import UTC, datetime
+from itertools import pairwise
 from pathlib import Path
 from typing import Any
 
@@ -195,18 +201,83 @@ def quarantine_log(store, log_id: str, region: str, reason: str, frames: int | N
                           {"log_id": log_id, "region": region, "reason": reason, "frames": frames})
 
 
+def merge_result(store, r: LogResult) -> LogOutcome:
+    """One log into the store: its evidence with its registry row in one transaction (changedet.ingest),
+    or, for a quarantine verdict, its registry row with the reason."""
+    if r.status == "quarantined":
+        quarantine_log(store, r.log_id, r.region, r.reason)
+        return LogOutcome(r.log_id, r.region, "quarantined", r.reason, seconds=r.seconds)
+    res = ingest_traversal(store, r.region, r.log_id, r.evidence, IngestMeta(r.observed_at, r.checksum))
+    return LogOutcome(r.log_id, r.region, res.status, res.reason, r.frames, res.cells, res.tiles,
+                      res.observations, r.seconds)
+
+
 def merge_results(store, results: list[LogResult]) -> list[LogOutcome]:
     """Ingest processed logs (one transaction each, with the registry row) and register quarantined ones,
-    in log-id order."""
-    out = []
-    for r in sorted(results, key=lambda r: r.log_id):
-        if r.status == "quarantined":
-            quarantine_log(store, r.log_id, r.region, r.reason)
-            out.append(LogOutcome(r.log_id, r.region, "quarantined", r.reason, seconds=r.seconds))
-            continue
-        res = ingest_traversal(store, r.region, r.log_id, r.evidence, IngestMeta(r.observed_at, r.checksum))
-        out.append(LogOutcome(r.log_id, r.region, res.status, res.reason, r.frames, res.cells, res.tiles,
-                              res.observations, r.seconds))
+    in log-id order (every result held in memory first; the flow streams instead: `stream_merge`)."""
+    return [merge_result(store, r) for r in sorted(results, key=lambda r: r.log_id)]
+
+
+# Started log -> call it to wait for the log: its LogResult, or a LogOutcome (status "failed") when the
+# work failed for good (retries spent); the flow builds these around its task futures.
+LogWork = Callable[[], LogResult | LogOutcome]
+
+
+@dataclass
+class StreamedNight:
+    """What `stream_merge` did."""
+
+    outcomes: list[LogOutcome]  # log-id order: merged logs and failed ones
+    merge_s: float  # the writer's time in merge_result (part of the stage's wall time)
+    peak_unmerged: int  # most logs started but not yet merged at one time (<= window)
+
+
+def stream_merge(store, pending: list[PendingLog], start: Callable[[PendingLog], LogWork], window: int,
+                 on_done: Callable[[int, LogOutcome], None] | None = None) -> StreamedNight:
+    """Ordered streaming merge of a night: the same store as processing every log and `merge_results`.
+
+    Logs are started (`start`) in log-id order, at most `window` of them not yet merged at any time;
+    the writer waits for the oldest started log, merges it (`merge_result`: one transaction), drops
+    it and starts the next. A log that finishes early waits, in its runner's future, only for the
+    logs before it, so memory is bounded by `window` logs' results (and work) instead of the night's;
+    a merged result's evidence is released (`evidence = None`). A failed log is reported and merges nothing. `on_done(k, outcome)` is called for the k-th log
+    (1-based) when it is settled. ValueError for window < 1 or a log id given twice."""
+    if window < 1:
+        raise ValueError(f"merge window must be at least 1 log, got {window}")
+    order = sorted(pending, key=lambda p: p.log_id)
+    dup = next((a.log_id for a, b in pairwise(order) if a.log_id == b.log_id), None)
+    if dup is not None:
+        raise ValueError(f"log {dup} is pending twice")
+    todo = iter(order)
+    started: deque[LogWork] = deque()
+    out = StreamedNight([], 0.0, 0)
+
+    def refill() -> None:
+        while len(started) < window:
+            p = next(todo, None)
+            if p is None:
+                break
+            started.append(start(p))
+        out.peak_unmerged = max(out.peak_unmerged, len(started))
+
+    refill()
+    while started:
+        done = started.popleft()()  # the oldest log; later ones keep running meanwhile
+        if isinstance(done, LogResult):
+            t = time.perf_counter()
+            outcome = merge_result(store, done)
+            out.merge_s += time.perf_counter() - t
+            # Release the evidence now: a runner's future / state can keep the LogResult itself alive in a
+            # reference cycle until the garbage collector runs (measured: every merged log of a Prefect
+            # night stayed in memory without this).
+            done.evidence = None
+        else:
+            outcome = done
+        del done
+        out.outcomes.append(outcome)
+        if on_done is not None:
+            on_done(len(out.outcomes), outcome)
+        refill()
     return out
 
 
@@ -352,19 +423,23 @@ __all__ = [
     "Discovery",
     "LogOutcome",
     "LogResult",
+    "LogWork",
     "NightConfig",
     "PendingLog",
     "RegionUpdate",
+    "StreamedNight",
     "build_report",
     "discover_logs",
     "export_tiles",
     "log_digest",
+    "merge_result",
     "merge_results",
     "quarantine_log",
     "region_report",
     "regions_to_update",
     "report_markdown",
     "run_log",
+    "stream_merge",
     "tile_states",
     "update_region",
     "write_report",

@@ -211,6 +211,8 @@ class PGFrameSource(ModelFrameSource):
     """PriorMaskMap for PACE and beta (decisions), PGMapNet for the vectors; both load on first use."""
 
     name = "pgmapnet"
+    vectors = "pgmapnet"
+    needs_context = True  # the SD map and the memory come from the store, through the PriorSnapshot
 
     def __init__(self, pg_checkpoint: str | Path | None = None, checkpoint: str | Path | None = None,
                  config: InferConfig = InferConfig(), device: str = "cpu"):

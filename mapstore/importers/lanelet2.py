@@ -92,9 +92,18 @@ def _coord(path: Path, el: ET.Element, key: str, limit: float) -> float:
 
 
 def _stream(path: Path) -> _Raw:
+    """One iterparse pass; each node / way / relation is cleared once read, and the root forgets each
+    top-level element, so the parser's memory does not grow with the file (what `_Raw` keeps does)."""
     raw = _Raw()
+    root: ET.Element | None = None
+    depth = 0
     try:
-        for _, el in ET.iterparse(path, events=("end",)):
+        for event, el in ET.iterparse(path, events=("start", "end")):
+            if event == "start":
+                root = el if root is None else root
+                depth += 1
+                continue
+            depth -= 1
             if el.tag == "node":
                 if el.get("action") != "delete":  # JOSM marks deleted objects instead of dropping them
                     raw.node_ids.append(el.get("id", ""))
@@ -115,6 +124,8 @@ def _stream(path: Path) -> _Raw:
                     }
                     raw.lanelets[el.get("id", "")] = (members, tags)
                 el.clear()
+            if depth == 1 and root is not None:
+                root.clear()  # the top-level element just read (the root's attributes are not used)
     except ET.ParseError as e:
         line, col = e.position
         raise ImportFormatError(
