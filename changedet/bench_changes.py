@@ -37,6 +37,7 @@ import numpy as np
 import shapely
 
 from changedet import metrics as M
+from changedet.decide import MODEL_DECISION, DecisionConfig, default_decision
 from changedet.infer import ModelFrameSource, PriorSnapshot, make_source
 from changedet.night import NightConfig, discover_logs, merge_results, run_log, tile_states, update_region
 from changedet.patch_lifecycle import list_patches
@@ -65,6 +66,9 @@ class ChangeBenchConfig:
     scenario_seed_step: int = 1000  # the k-th retry uses seed + k * 1000 (far from the seeds a user walks)
     min_separation_m: float = 30.0  # change areas at least this far apart (SimulateConfig default)
     night: NightConfig = field(default_factory=lambda: NightConfig(auto_apply=True))  # nightly stages, auto-apply
+    decision: DecisionConfig | None = None  # the decisions (replaces night.decision); None: the frame source's
+    #                                         default (changedet.decide.default_decision); MODEL_DECISION for the
+    #                                         preset calibrated for network frames
     metrics: M.MetricsConfig = field(default_factory=M.MetricsConfig)
     quality: M.QualityConfig = field(default_factory=M.QualityConfig)
     # the issue's targets (issue 6, "Targets"); the oracle's F1 target separates aggregation from the network
@@ -215,6 +219,8 @@ def run_change_benchmark(map_source: str | Sequence[str], n_changes: int, traver
     source, vectors_name = vector_source(frames, vectors, checkpoint, seed)
     if isinstance(source, ModelFrameSource):
         source.check()  # a missing checkpoint fails before anything is simulated
+    decision = cfg.decision if cfg.decision is not None else default_decision(source.name)
+    cfg = replace(cfg, night=replace(cfg.night, decision=decision))
     if workdir is not None:
         Path(workdir).mkdir(parents=True, exist_ok=True)
         res = _run(sources, n_changes, traversals, seed, frames, source, cfg, Path(workdir))
@@ -223,8 +229,16 @@ def run_change_benchmark(map_source: str | Sequence[str], n_changes: int, traver
             res = _run(sources, n_changes, traversals, seed, frames, source, cfg, Path(tmp))
     g = res["patch_geometry_error"]
     res["vectors"] = vectors_name
+    res["decision"] = {"preset": _preset_name(decision),
+                       "vote_share": decision.vote_share, "min_err_mass": decision.min_err_mass,
+                       "err_cell_level": decision.err_cell_level}
     res[f"patch_geometry_error_{vectors_name}"] = {k: g[k] for k in ("median_m", "p90_m", "n", "unmatched")}
     return res
+
+
+def _preset_name(decision: DecisionConfig) -> str:
+    """"oracle" / "model" for the two presets of changedet.decide, "custom" for any other config."""
+    return {DecisionConfig(): "oracle", MODEL_DECISION: "model"}.get(decision, "custom")
 
 
 def _run(sources: list[str], n_changes: int, traversals: int, seed: int, frames: str, source,

@@ -85,6 +85,56 @@ class DecisionConfig:
         if self.min_traversals < 1:
             raise ValueError(f"DecisionConfig.min_traversals must be >= 1, got {self.min_traversals}")
 
+    @classmethod
+    def for_source(cls, name: str) -> DecisionConfig:
+        """The preset for a frame source's `.name`: "oracle" -> the defaults above (set for the oracle's noise
+        floor); "model" / "pgmapnet" (PACE from PriorMaskMap either way) -> `MODEL_DECISION`."""
+        if name == "oracle":
+            return cls()
+        if name in NETWORK_SOURCES:
+            return MODEL_DECISION
+        raise ValueError(f"no decision preset for frame source {name!r}; expected oracle or "
+                         f"{' / '.join(NETWORK_SOURCES)}")
+
+
+NETWORK_SOURCES = ("model", "pgmapnet")  # frame sources whose PACE comes from the network (changedet.infer, pg_source)
+
+# Decisions for network frames (PriorMaskMap PACE), calibrated on the TRAINING geography only (the validation
+# maps in shared/data are the test set and were not used). The network's erroneous probability on UNCHANGED
+# tiles is far above the oracle's (~0): over 672 voting (tile, traversal) rows of unchanged tiles (osm:helsinki
+# and osm:kotka, no-change runs with 3 nights x 8 random drives, and the unchanged tiles of 8-change runs with
+# 3 nights x (8 + 2) drives, seed 0), the erroneous share has median ~0.01, 90th percentile 0.04-0.10 and 99th
+# 0.12-0.28, the erroneous mass 90th percentile 3-8 and 99th 12-19 cell-equivalents; with the oracle floors
+# (0.04 / 4) 14 % of those rows vote "changed" (the vote model assumes 5 %) and 2 unchanged tiles became
+# `changed`. The changed tiles of the same runs mostly stay inside that noise (median share 0.02): only a change
+# with share >= 0.11 and mass >= 18 stands out. Among the floors that leave no unchanged training tile
+# `changed`, these keep the most detections (1 of 25 truth tiles; 2 with the oracle floors) with the fewest
+# noise votes (1.3 % of unchanged rows, ~99 % below the floor). Measured with
+#   run_change_benchmark("osm:helsinki", 0, 3, 0, "model", ChangeBenchConfig(random_drives_per_night=8,
+#       night=NightConfig(auto_apply=False)), workdir=D)   (also osm:kotka; and 8 changes, 2 random drives)
+# (= `changedet bench changes ... --random-drives 8 --frames model --keep D` without the auto-apply, so no
+# patch resets evidence), then the kept store's `tile_traversals` re-decided over a grid of floors.
+MODEL_DECISION = DecisionConfig(
+    vote_share=0.12,  # erroneous share: the unchanged rows' 98th-99th percentile (0.04: their ~75th)
+    min_err_mass=15.0,  # erroneous mass (cell-equivalents, ~3.8 m^2): the unchanged rows' ~99th percentile
+    err_cell_level=0.5,  # the no-vote cap changed no decision at 0.5 / 0.6 / 0.7 on those runs: kept
+    # hit / false-alarm rates stay the oracle's: with these floors the measured false-alarm rate per vote is
+    # ~0.013 (< the 0.05 assumed), so each vote is weighed conservatively
+)
+# Whether runs on network frames decide with MODEL_DECISION by default (`default_decision`). Off: measured on the
+# real maps (the test set, docs/results.md "Decisions calibrated for network frames") the preset removes every
+# false alarm of the no-change control and raises precision, but loses more recall than that gains (tile F1
+# 0.56 / 0.53 / 0.53 / 0.80 -> 0.60 / 0.29 / 0.55 / 0.46 on AV2 adcf / 7fab / 3bff and Lanelet2).
+NETWORK_PRESET_BY_DEFAULT = False
+
+
+def default_decision(source_name: str) -> DecisionConfig:
+    """The decisions a nightly run / benchmark with frame source `source_name` uses unless told otherwise:
+    `DecisionConfig.for_source(source_name)` when NETWORK_PRESET_BY_DEFAULT, else the oracle defaults (an
+    unknown source name is a ValueError either way)."""
+    preset = DecisionConfig.for_source(source_name)
+    return preset if NETWORK_PRESET_BY_DEFAULT else DecisionConfig()
+
 
 @dataclass(frozen=True)
 class TileDecision:

@@ -34,7 +34,7 @@ from pathlib import Path
 from typing import Any
 
 import sql as sql_files
-from changedet.decide import DecisionConfig, decide_tiles
+from changedet.decide import DecisionConfig, decide_tiles, default_decision
 from changedet.evidence import EvidenceConfig, TraversalEvidence
 from changedet.infer import InferConfig, PriorSnapshot, process_log
 from changedet.ingest import IngestMeta, ingest_traversal
@@ -58,6 +58,12 @@ class NightConfig:
     decision: DecisionConfig = field(default_factory=DecisionConfig)
     patch: PatchConfig = field(default_factory=PatchConfig)
     vet: VetConfig = field(default_factory=VetConfig)
+
+    @classmethod
+    def for_source(cls, name: str, auto_apply: bool = False) -> NightConfig:
+        """The defaults with the default decisions for the frame source `name` (`changedet.decide.default_decision`:
+        network frames carry far more erroneous-probability noise on unchanged tiles than the oracle)."""
+        return cls(auto_apply=auto_apply, decision=default_decision(name))
 
 
 @dataclass(frozen=True)

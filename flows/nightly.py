@@ -165,8 +165,8 @@ def nightly(db: str, logs: str, runner: str = "thread", workers: int | None = No
     t_start = time.perf_counter()
     started = datetime.now(UTC)
     out_dir = Path(out) if out else default_out()
-    config = night.NightConfig(auto_apply=auto_apply)
     source = make_source(frames, model, seed)
+    config = night.NightConfig.for_source(source.name, auto_apply=auto_apply)  # decisions fit the source's noise
     if isinstance(source, ModelFrameSource):
         source.check()  # a missing checkpoint fails the run before any log is touched
     timings: dict[str, float] = {}

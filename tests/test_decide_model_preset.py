@@ -1,0 +1,60 @@
+"""The decision preset for network frames (`changedet.decide.MODEL_DECISION`) and where it is chosen.
+
+Fast: hand-made per-(tile, traversal) numbers at the network's measured noise level, no network run."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from changedet import decide
+from changedet.bench_changes import ChangeBenchConfig
+from changedet.decide import MODEL_DECISION, DecisionConfig, tile_posteriors, traversal_votes
+from changedet.infer import ModelFrameSource, make_source
+from changedet.night import NightConfig
+
+# one unchanged tile seen whole by three traversals, at the network's noise on the training worlds: erroneous
+# share 0.10 and mass 8 cell-equivalents (about the 95th percentile of unchanged rows, see MODEL_DECISION)
+NOISE_ERR, NOISE_REL = 8.0, 72.0  # share 8 / 80 = 0.10
+CELLS = 8000  # cells of the tile each traversal observed (of 10,000)
+
+
+def _tile_state(cfg: DecisionConfig, err: float, rel: float, n: int = 3) -> tuple[np.ndarray, str]:
+    votes, valid = traversal_votes(np.full(n, CELLS), np.full(n, err), np.full(n, rel), cfg, coverage=np.ones(n))
+    _, _, _, _, state = tile_posteriors(np.zeros(n, dtype=np.int64), votes, valid, np.zeros(n), cfg)
+    return votes, str(state[0])
+
+
+def test_preset_chosen_by_frame_source_name():
+    assert DecisionConfig.for_source("oracle") == DecisionConfig()
+    assert DecisionConfig.for_source("model") is MODEL_DECISION
+    assert DecisionConfig.for_source("pgmapnet") is MODEL_DECISION  # PACE still from PriorMaskMap
+    assert MODEL_DECISION != DecisionConfig()
+    with pytest.raises(ValueError, match="camera"):
+        DecisionConfig.for_source("camera")
+
+
+@pytest.mark.parametrize("by_default", [True, False])
+def test_night_config_takes_the_source_default(monkeypatch, by_default):
+    monkeypatch.setattr(decide, "NETWORK_PRESET_BY_DEFAULT", by_default)
+    model, oracle = ModelFrameSource(), make_source("oracle")  # the checkpoint loads only on first use
+    cfg = NightConfig.for_source(model.name, auto_apply=True)
+    assert cfg.auto_apply
+    assert cfg.decision == (MODEL_DECISION if by_default else DecisionConfig())
+    assert decide.default_decision("pgmapnet") == cfg.decision
+    assert NightConfig.for_source(oracle.name) == NightConfig()  # the oracle path is exactly the old default
+    assert ChangeBenchConfig().decision is None  # the bench takes the source's default unless told otherwise
+    with pytest.raises(ValueError, match="camera"):
+        NightConfig.for_source("camera")
+
+
+def test_model_preset_rejects_network_noise_the_oracle_preset_accepts():
+    votes, state = _tile_state(DecisionConfig(), NOISE_ERR, NOISE_REL)
+    assert votes.all() and state == "changed"  # three noisy traversals change the tile under the oracle preset
+    votes, state = _tile_state(MODEL_DECISION, NOISE_ERR, NOISE_REL)
+    assert not votes.any() and state == "unchanged"
+
+
+def test_model_preset_still_votes_on_a_deleted_divider():
+    votes, state = _tile_state(MODEL_DECISION, 30.0, 70.0)  # share 0.3, mass 30: a deleted divider
+    assert votes.all() and state == "changed"
