@@ -121,11 +121,13 @@ MODEL_DECISION = DecisionConfig(
     # hit / false-alarm rates stay the oracle's: with these floors the measured false-alarm rate per vote is
     # ~0.013 (< the 0.05 assumed), so each vote is weighed conservatively
 )
-# Whether runs on network frames decide with MODEL_DECISION by default (`default_decision`). Off: measured on the
-# real maps (the test set, docs/results.md "Decisions calibrated for network frames") the preset removes every
-# false alarm of the no-change control and raises precision, but loses more recall than that gains (tile F1
-# 0.56 / 0.53 / 0.53 / 0.80 -> 0.60 / 0.29 / 0.55 / 0.46 on AV2 adcf / 7fab / 3bff and Lanelet2).
-NETWORK_PRESET_BY_DEFAULT = False
+# Whether runs on network frames decide with MODEL_DECISION by default (`default_decision`). On, as a product
+# rule: a missed change leaves the prior as it was (later nights add evidence), a false update corrupts it. On the
+# real maps (the test set, docs/results.md "Decisions calibrated for network frames") the preset never raised
+# false updates (0 / 5.1 / 2.8 / 2.5 % -> 0 / 2.6 / 2.8 / 2.5 % on AV2 adcf / 7fab / 3bff and Lanelet2) and
+# the no-change control went from 2 applied patches to none, at a recall cost (tile F1 0.56 / 0.53 / 0.53 / 0.80
+# -> 0.60 / 0.29 / 0.55 / 0.46). The thresholds were chosen on the training worlds only; this switch is policy.
+NETWORK_PRESET_BY_DEFAULT = True
 
 
 def default_decision(source_name: str) -> DecisionConfig:
