@@ -541,6 +541,8 @@ def train_cmd(
     train_frames: int = typer.Option(6000, "--train-frames", help="Cached training frames (OSM + procedural worlds)."),
     no_validate: bool = typer.Option(False, "--no-validate", help="Skip the real-map validation at the end."),
     finish_only: bool = typer.Option(False, "--finish", help="Only validate an existing --out and write its JSON."),
+    init: Optional[Path] = typer.Option(None, "--init", help="Fine-tune: start from this checkpoint of the same "
+                                        "model (fresh optimizer and schedule over --steps)."),
     as_json: bool = typer.Option(False, "--json"),
 ) -> None:
     """Train a model on the geography-split train set (resumes an interrupted run of the same --out)."""
@@ -554,10 +556,13 @@ def train_cmd(
         fail(str(e))
     if steps is None and minutes is None and not finish_only:
         fail("give --steps N or --minutes M (or both)")
+    if init is not None and not init.is_file():
+        fail(f"{init}: no such checkpoint to start from (--init)")
     try:
         run = RunConfig(train_frames=train_frames)
         meta = finish(out, run) if finish_only else run_training(config, model, out, steps, minutes, run,
-                                                                 do_validate=not no_validate, range_name=range_name)
+                                                                 do_validate=not no_validate, range_name=range_name,
+                                                                 init=init)
     except ValueError as e:
         fail(str(e))
     if as_json:

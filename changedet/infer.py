@@ -7,7 +7,8 @@ observations; only PGMapNet reads it):
 
 * `ModelFrameSource(checkpoint)` - the shipped PriorMaskMap network. Per frame: the prior window
   around the (reported) pose in the ego frame, clipped to the `max_prior` instances nearest the
-  ego vehicle, resampled to 20 points and normalised, and its raster (`models.bev.rasterize`); the
+  ego vehicle, resampled to 20 points and normalised, and the raster of the whole window
+  (`models.bev.rasterize`); the
   sensor frame from the log; frames batched through the network; outputs are the PACE
   probabilities (softmax of `pace_logits`), the refined mask beta and the scored vectors
   (`models.priormaskmap.postprocess`, ego metres) above `score_threshold`.
@@ -198,8 +199,11 @@ def prior_inputs(prior_vectors: list, cfg: InferConfig = InferConfig(), grid=DEF
     """One frame's prior for the network from ego vectors (EgoVector-like: cls, pts (P, 2) metres).
 
     Returns prior_pts (N, M, 2) normalised, prior_cls (N,) int64, prior_valid (N,) bool, prior_raster
-    (3, H, W) float32 (the `max_prior` vectors nearest the ego vehicle, as changedet.synth.dataset trains)."""
+    (3, H, W) float32. The vector prior holds the `max_prior` vectors nearest the ego vehicle; the raster
+    holds them all, so a prior line past the N-th is not mistaken for a missing one (as
+    changedet.synth.dataset.make_sample)."""
     vecs = [(int(v.cls), np.asarray(v.pts, dtype=np.float64)) for v in prior_vectors if len(v.pts) >= 2]
+    raster = rasterize(vecs, grid).astype(np.float32)  # (3, H, W)
     if len(vecs) > cfg.max_prior:
         d = [float(np.min(np.hypot(p[:, 0], p[:, 1]))) for _, p in vecs]
         vecs = [vecs[k] for k in np.argsort(d, kind="stable")[: cfg.max_prior]]
@@ -210,7 +214,7 @@ def prior_inputs(prior_vectors: list, cfg: InferConfig = InferConfig(), grid=DEF
         pts[k] = np.clip(grid.normalize(resample_polyline(p, cfg.num_points)), 0.0, 1.0)
         cls[k], valid[k] = c, True
     return {"prior_pts": pts, "prior_cls": cls, "prior_valid": valid,
-            "prior_raster": rasterize(vecs, grid).astype(np.float32)}
+            "prior_raster": raster}
 
 
 class ModelFrameSource:

@@ -15,6 +15,7 @@ made at batch time (changedet.synth.pg_inputs: jittered SD, simulated memory) an
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
 import time
 from dataclasses import dataclass
@@ -50,7 +51,10 @@ class RunConfig:
 
 def side_paths(out: Path) -> dict[str, Path]:
     out = Path(out)
-    run_dir = project_data_dir() / "runs" / out.stem
+    # keyed by the whole path: two runs writing checkpoints of the same name in different folders
+    # (models/weights/priormaskmap_tiny.pt, data/ft/priormaskmap_tiny.pt) must not resume each other
+    tag = hashlib.sha1(str(out.resolve()).encode()).hexdigest()[:8]
+    run_dir = project_data_dir() / "runs" / f"{out.stem}-{tag}"
     return {"csv": out.with_suffix(".loss.csv"), "png": out.with_suffix(".loss.png"), "json": out.with_suffix(".json"),
             "resume": run_dir / "resume.pt"}
 
@@ -70,11 +74,14 @@ def run_training(config: str = "tiny", variant: str = "priormaskmap", out: Path 
                  steps: int | None = None, minutes: float | None = None, run: RunConfig = RunConfig(),
                  data_cfg: DatasetConfig = DatasetConfig(), train_cfg: TrainConfig | None = None,
                  do_validate: bool = True, progress: bool = True, range_name: str = "60x30",
-                 model_cfg: AnyConfig | None = None, pg_cfg: PGInputConfig = PGInputConfig()) -> dict:
+                 model_cfg: AnyConfig | None = None, pg_cfg: PGInputConfig = PGInputConfig(),
+                 init: Path | str | None = None) -> dict:
     """Train (resuming if a resume file exists), save weights, validate, write the JSON; returns it.
 
     variant: a model name (changedet.model_zoo, ablations included); range_name: PGMapNet's range;
-    model_cfg: a config to use instead of the named one (tests: a smaller network)."""
+    model_cfg: a config to use instead of the named one (tests: a smaller network); init: a checkpoint
+    of the same model to start from (fine-tuning: its weights, a fresh optimizer and schedule; the
+    JSON records it and the total steps)."""
     torch.set_num_threads(run.threads)
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -85,7 +92,12 @@ def run_training(config: str = "tiny", variant: str = "priormaskmap", out: Path 
         train_cfg = TrainConfig(max_steps=steps, max_minutes=minutes)
     spec = spec_of(model_cfg) if model_cfg is not None else parse_model(variant, config, range_name)
     model_cfg = spec.cfg
-    model = build_network(spec)
+    if init is None:
+        model, init_meta = build_network(spec), None
+    else:  # fine-tuning: the checkpoint's network, config included (older checkpoints keep their options)
+        model, spec, init_meta = _load_init(spec.name, Path(init))
+        model_cfg = spec.cfg
+        model.train()
     pg = is_pgmapnet(model)
     t0 = time.perf_counter()
     if pg:
@@ -114,6 +126,11 @@ def run_training(config: str = "tiny", variant: str = "priormaskmap", out: Path 
     }
     if pg:
         meta["pg_inputs"] = dataclasses.asdict(pg_cfg)
+    if init_meta is not None:
+        meta["init"] = init_meta
+        meta["total_steps"] = init_meta.get("total_steps", init_meta.get("steps", 0)) + res.steps
+        meta["total_training_time_s"] = round(init_meta.get("total_training_time_s",
+                                                            init_meta.get("training_time_s", 0.0)) + res.elapsed_s, 1)
     save_weights(model, out, meta)
     if do_validate:
         val = validate(out, run, data_cfg, pg_cfg=pg_cfg)
@@ -122,6 +139,14 @@ def run_training(config: str = "tiny", variant: str = "priormaskmap", out: Path 
         save_weights(model, out, meta)
     paths["json"].write_text(json.dumps(meta, indent=2))
     return meta
+
+
+def _load_init(name: str, init: Path) -> tuple[torch.nn.Module, object, dict]:
+    """The network of checkpoint `init` (it must hold model `name`), its ModelSpec, and what to record
+    of it: path, steps, training time, data and validation of that run."""
+    net, spec, init_meta = load_network(init, expect=name)
+    keep = ("steps", "training_time_s", "total_steps", "total_training_time_s", "validation", "data", "init")
+    return net, spec, {"checkpoint": str(init), **{k: init_meta[k] for k in keep if k in init_meta}}
 
 
 def finish(out: Path | str, run: RunConfig = RunConfig(), data_cfg: DatasetConfig = DatasetConfig()) -> dict:

@@ -176,6 +176,19 @@ def plot_losses(csv_path: Path, png_path: Path) -> None:
     plt.close(fig)
 
 
+def _check_resume_matches(resume_path: Path, ck: dict, model: nn.Module, cfg: TrainConfig) -> None:
+    """ValueError when a resume file belongs to another run (another model config or step budget):
+    continuing it would silently train past its schedule's horizon or mix two runs."""
+    was_model, was_train = ck.get("model_config"), ck.get("train_config") or {}
+    if was_model is not None and was_model != config_to_dict(model.cfg):
+        raise ValueError(f"{resume_path}: this resume file was written for another model config; delete it "
+                         f"to start over, or train to another --out")
+    for key in ("max_steps", "max_minutes"):
+        if was_train.get(key) != getattr(cfg, key):
+            raise ValueError(f"{resume_path}: this resume file is of a run with {key}={was_train.get(key)}, "
+                             f"not {getattr(cfg, key)}; delete it to start over, or train to another --out")
+
+
 def train(
     model: nn.Module,
     stream: Callable[[int], Iterator[dict]],
@@ -199,6 +212,7 @@ def train(
     step, elapsed, horizon = 0, 0.0, cfg.max_steps
     if resume_path.is_file():
         ck = torch.load(resume_path, map_location="cpu", weights_only=False)
+        _check_resume_matches(resume_path, ck, model, cfg)
         model.load_state_dict(ck["model"])
         opt.load_state_dict(ck["optimizer"])
         step, elapsed, horizon = ck["step"], ck["elapsed_s"], ck["horizon"]

@@ -78,6 +78,16 @@ def test_resume_gives_the_same_state(tmp_path):
     assert (tmp_path / "a.png").stat().st_size > 1000
 
 
+def test_a_resume_file_of_another_run_is_refused(tmp_path):
+    """Resuming a 2-step run's file with a 5-step budget would train past its schedule: a clear error."""
+    cfg = TrainConfig(max_steps=4, warmup_steps=1, checkpoint_every=1, seed=3)
+    train(_model(), _stream, cfg, tmp_path / "r.pt", tmp_path / "r.csv", stop_after=2, progress=False)
+    before = (tmp_path / "r.pt").read_bytes()
+    with pytest.raises(ValueError, match="max_steps=4, not 5"):
+        train(_model(), _stream, replace(cfg, max_steps=5), tmp_path / "r.pt", tmp_path / "r.csv", progress=False)
+    assert (tmp_path / "r.pt").read_bytes() == before  # the interrupted run can still be resumed as it was
+
+
 def test_minutes_budget_sets_a_horizon(tmp_path):
     cfg = TrainConfig(max_minutes=0.05, calib_steps=2, warmup_steps=1, checkpoint_every=1000)
     res = train(_model(), _stream, cfg, tmp_path / "m.pt", tmp_path / "m.csv", progress=False)

@@ -34,6 +34,7 @@ from changedet.synth.bias import TOPOLOGY_BIASES, biased_prior
 from changedet.synth.drives import DriveConfig, plan_traversals
 from changedet.synth.procedural import ProceduralConfig, procedural_world
 from changedet.synth.sensor import SensorConfig, dashed_flags, render_frame
+from changedet.synth.segments import SegmentConfig, segment_world
 from changedet.synth.world import World
 from mapstore.window import WindowIndex
 from models.bev import DEFAULT_GRID, BEVGrid, rasterize
@@ -62,6 +63,8 @@ class DatasetConfig:
     train_world_weights: tuple[float, ...] = (0.45, 0.3, 0.25)
     # ours: procedural variety (lanes each way, lane width in metres)
     procedural_variants: tuple[tuple[int, int, float], ...] = ((2, 2, 3.5), (1, 1, 3.25), (3, 2, 3.6), (1, 2, 3.0))
+    # ours: the training worlds' lines cut into HD-map-length pieces (changedet.synth.segments); None: as generated
+    train_segments: SegmentConfig | None = SegmentConfig()
 
 
 @dataclass
@@ -299,13 +302,19 @@ def cache_dir() -> Path:
 
 
 def cached_frames(source: str | Path, n_frames: int, seed: int, cfg: DatasetConfig = DatasetConfig(),
-                  world: World | None = None, progress: bool = False, grid: BEVGrid = DEFAULT_GRID) -> BaseFrames:
+                  world: World | None = None, progress: bool = False, grid: BEVGrid = DEFAULT_GRID,
+                  segments: SegmentConfig | None = None) -> BaseFrames:
     """n_frames base frames of one world, generated in seeded shards and cached (resumable).
 
     grid: the BEV grid (and so the perception range) of the frames; a non-default grid (PGMapNet's
-    100 m x 50 m range) is part of the cache key, the default one is not (older shards stay valid)."""
-    parts_key = {"v": CACHE_VERSION, "src": str(source), "seed": seed, "cfg": asdict(cfg),
+    100 m x 50 m range) is part of the cache key, the default one is not (older shards stay valid).
+    segments: cut the world's lines into pieces first (the training worlds; part of the cache key)."""
+    cfg_key = asdict(cfg)
+    cfg_key.pop("train_segments")  # only `segments` below changes what this world's frames hold
+    parts_key = {"v": CACHE_VERSION, "src": str(source), "seed": seed, "cfg": cfg_key,
                  "sensor": asdict(SensorConfig())}
+    if segments is not None:
+        parts_key["segments"] = asdict(segments)
     if grid != DEFAULT_GRID:
         parts_key["grid"] = asdict(grid)
     key = _cache_key(parts_key)
@@ -319,6 +328,8 @@ def cached_frames(source: str | Path, n_frames: int, seed: int, cfg: DatasetConf
         if not path.exists():
             if world is None:
                 world = load_world(source)
+                if segments is not None:
+                    world = segment_world(world, segments)
             rng = np.random.default_rng([seed, s])
             generate_frames(world, n, rng, cfg, grid=grid).to_npz(path)
             if progress:
@@ -345,9 +356,11 @@ def build_split(split: str, n_frames: int, seed: int, bias: str = "train", cfg: 
                 worlds = procedural_worlds(cfg)
                 for k, m in enumerate(_split_counts(n, np.ones(len(worlds)))):
                     if m:
-                        parts.append(cached_frames(f"procedural:{k}", m, seed, cfg, worlds[k], progress, grid))
+                        world = worlds[k] if cfg.train_segments is None else segment_world(worlds[k], cfg.train_segments)
+                        parts.append(cached_frames(f"procedural:{k}", m, seed, cfg, world, progress, grid,
+                                                   cfg.train_segments))
             else:
-                parts.append(cached_frames(name, n, seed, cfg, None, progress, grid))
+                parts.append(cached_frames(name, n, seed, cfg, None, progress, grid, cfg.train_segments))
     elif split == "val":
         maps = validation_maps()
         counts = _split_counts(n_frames, np.ones(len(maps)))
@@ -401,7 +414,8 @@ def make_sample(frames: BaseFrames, i: int, prior: list[tuple[int, np.ndarray]],
                 grid: BEVGrid = DEFAULT_GRID) -> dict:
     """Frame i with a prior -> numpy arrays of one sample (model tensor interface, no batch axis)."""
     truth = frames.true_vectors(i)
-    prior = _clip_prior(prior, cfg.max_prior)
+    raster_prior = prior  # M_R shows every prior vector in range: a raster has no instance limit
+    prior = _clip_prior(prior, cfg.max_prior)  # the vector prior (DPQG tokens, anchors): the N nearest
     pp = np.zeros((cfg.max_prior, cfg.num_points, 2), np.float32)  # (N, M, 2) normalised
     pc = np.zeros(cfg.max_prior, np.int64)
     pv = np.zeros(cfg.max_prior, bool)
@@ -411,7 +425,7 @@ def make_sample(frames: BaseFrames, i: int, prior: list[tuple[int, np.ndarray]],
     return {
         "sensor": frames.sensor[i].astype(np.float32),  # (3, H, W)
         "prior_pts": pp, "prior_cls": pc, "prior_valid": pv,
-        "prior_raster": rasterize(prior, grid).astype(np.float32),  # (3, H, W)
+        "prior_raster": rasterize(raster_prior, grid).astype(np.float32),  # (3, H, W)
         "gt_raster": rasterize(truth, grid).astype(np.float32),  # (3, H, W)
         "gt_labels": np.asarray([c for c, _ in truth], np.int64),  # (K,)
         "gt_pts": (np.stack([grid.normalize(p) for _, p in truth]).astype(np.float32)
