@@ -6,8 +6,9 @@ region's prior map and `context` the region's `changedet.pg_source.RegionContext
 observations; only PGMapNet reads it):
 
 * `ModelFrameSource(checkpoint)` - the shipped PriorMaskMap network. Per frame: the prior window
-  around the (reported) pose in the ego frame, clipped to the `max_prior` instances nearest the
-  ego vehicle, resampled to 20 points and normalised, and the raster of the whole window
+  around the (reported) pose in the ego frame, nearest to the ego vehicle first (the network
+  examines `max_prior` = N of them per decoder pass, up to `prior_capacity`), resampled to 20 points
+  and normalised, and the raster of the whole window
   (`models.bev.rasterize`); the
   sensor frame from the log; frames batched through the network; outputs are the PACE
   probabilities (softmax of `pace_logits`), the refined mask beta and the scored vectors
@@ -42,6 +43,7 @@ from changedet.evidence import EvidenceConfig, TraversalEvidence, traversal_evid
 from changedet.frame_outputs import FrameOutputs, FrameVector
 from changedet.logs import DriveLog, LogError, read_ground_truth, read_log
 from changedet.paths import ROOT
+from changedet.synth.dataset import nearest_first
 from mapstore.elements import MapElement
 from mapstore.window import WindowIndex
 from models.bev import DEFAULT_GRID, NUM_POINTS, rasterize, resample_polyline
@@ -61,6 +63,7 @@ class InferConfig:
     score_threshold: float = 0.3  # vectors scoring lower are dropped; the local map also needs >= 2 key
     #                               frames per track (changedet.evidence), so a low threshold is safe
     max_prior: int = 35  # prior instances per frame (the paper's N = 35; changedet.synth.dataset trains so)
+    prior_capacity: int = 70  # prior instances passed on, nearest first: the network examines them N at a time
     num_points: int = NUM_POINTS  # points per prior vector fed to the network (20)
     torch_threads: int | None = None  # intra-op threads for torch; None leaves torch's default
     region_margin_m: float = 500.0  # a pose farther than this outside the prior map's bbox is a bad log
@@ -199,17 +202,16 @@ def prior_inputs(prior_vectors: list, cfg: InferConfig = InferConfig(), grid=DEF
     """One frame's prior for the network from ego vectors (EgoVector-like: cls, pts (P, 2) metres).
 
     Returns prior_pts (N, M, 2) normalised, prior_cls (N,) int64, prior_valid (N,) bool, prior_raster
-    (3, H, W) float32. The vector prior holds the `max_prior` vectors nearest the ego vehicle; the raster
-    holds them all, so a prior line past the N-th is not mistaken for a missing one (as
+    (3, H, W) float32. The vector prior holds up to `prior_capacity` vectors, the `max_prior` nearest
+    the ego vehicle first (the network examines them N at a time); the raster holds them all, so a
+    prior line past the last slot is not mistaken for a missing one (as
     changedet.synth.dataset.make_sample)."""
     vecs = [(int(v.cls), np.asarray(v.pts, dtype=np.float64)) for v in prior_vectors if len(v.pts) >= 2]
     raster = rasterize(vecs, grid).astype(np.float32)  # (3, H, W)
-    if len(vecs) > cfg.max_prior:
-        d = [float(np.min(np.hypot(p[:, 0], p[:, 1]))) for _, p in vecs]
-        vecs = [vecs[k] for k in np.argsort(d, kind="stable")[: cfg.max_prior]]
-    pts = np.zeros((cfg.max_prior, cfg.num_points, 2), np.float32)  # (N, M, 2)
-    cls = np.zeros(cfg.max_prior, np.int64)
-    valid = np.zeros(cfg.max_prior, bool)
+    vecs = nearest_first(vecs, cfg.max_prior, cfg.prior_capacity)
+    pts = np.zeros((cfg.prior_capacity, cfg.num_points, 2), np.float32)  # (N_slots, M, 2)
+    cls = np.zeros(cfg.prior_capacity, np.int64)
+    valid = np.zeros(cfg.prior_capacity, bool)
     for k, (c, p) in enumerate(vecs):
         pts[k] = np.clip(grid.normalize(resample_polyline(p, cfg.num_points)), 0.0, 1.0)
         cls[k], valid[k] = c, True

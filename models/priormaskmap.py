@@ -5,7 +5,8 @@ Inputs (dict of tensors, batch B; see docs/model.md):
   prior_valid (B, N) bool; prior_raster (B, 3, 200, 100); in training also gt_raster (B, 3, 200, 100)
   (PACE mixing, Eq. 3) - "noprior" needs only sensor.
 Outputs (dict):
-  pred_logits (B, Q, 3); pred_pts (B, Q, P, 2) normalised; seg_logits (B, 3, 200, 100);
+  pred_logits (B, Q, 3); pred_pts (B, Q, P, 2) normalised (in evaluation with N_in > N prior instances:
+  Q + N_in - N outputs, the extra ones from anchored passes over the later instances, `_later_chunks`); seg_logits (B, 3, 200, 100);
   pace_logits (B, 3, 200, 100) [reliable, erroneous, empty] and beta (B, 1, 200, 100) - None for the
   baselines; prior_raster_used (B, 3, 200, 100) the raster the network saw (mixed in training);
   aux: list of {pred_logits, pred_pts} of the earlier decoder layers; one2many: the same for the
@@ -28,6 +29,8 @@ from models.decoder import MapDecoder
 from models.dpqg import DPQG, cmask_cells, sample_cells
 from models.encoder import BEVEncoder, conv_gn_relu
 from models.pace import OCC_THRESHOLD, PACE, RELIABLE, mix_prior_raster
+
+NO_QUERY_LOGIT = -1e4  # class logit of an output that stands for no instance (a padding prior slot)
 
 
 class PriorMaskMap(nn.Module):
@@ -95,6 +98,37 @@ class PriorMaskMap(nn.Module):
         cls_bias[:, :n] = self.anchor_cls_gain * onehot * valid[..., None].to(queries.dtype)
         return {"queries": queries, "ref_init": ref_init, "ref_mask": ref_mask, "cls_bias": cls_bias}
 
+    def _later_chunks(self, batch: dict, keep: torch.Tensor, raster_tokens: tuple, ctx: torch.Tensor
+                      ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Evaluation with more prior instances than the network's N: every further chunk of N instances
+        gets its own anchored decoder pass over the same BEV context, PACE and raster tokens.
+
+        keep (B, H, W) C_mask cells; ctx (B, C, h, w) -> extra logits (B, E, K), points (B, E, P, 2): one
+        output per instance past the first N (E = N_in - N); padding instances get NO_QUERY_LOGIT.
+        """
+        cfg = self.cfg
+        n_net, q = cfg.num_prior_instances, cfg.num_queries
+        pts_all = batch["prior_pts"].to(ctx.dtype)  # (B, N_in, M, 2)
+        cls_all, valid_all = batch["prior_cls"].long(), batch["prior_valid"].bool()
+        b = ctx.shape[0]
+        logits, points = [], []
+        for a in range(n_net, pts_all.shape[1], n_net):
+            pts, cls_p, valid_p = pts_all[:, a : a + n_net], cls_all[:, a : a + n_net], valid_all[:, a : a + n_net]
+            n_c = pts.shape[1]
+            if not valid_p.any():
+                logits.append(torch.full((b, n_c, cfg.num_classes), NO_QUERY_LOGIT, dtype=ctx.dtype, device=ctx.device))
+                points.append(pts)
+                continue
+            vec = self.dpqg.vector_tokens(pts, cls_p, valid_p, sample_cells(keep, pts))
+            queries = self.inst_queries.weight[:q][None].expand(b, -1, -1)  # (B, Q, C)
+            anchors = self._anchors(queries, vec[0], pts, cls_p, valid_p)
+            queries = self.dpqg(anchors.pop("queries"), [raster_tokens, vec])
+            lg, p = self.decoder(queries, ctx, None, anchors["ref_init"], anchors["ref_mask"], anchors["cls_bias"])[-1]
+            lg = lg[:, :n_c].masked_fill(~valid_p[..., None], NO_QUERY_LOGIT)  # only the anchored queries count
+            logits.append(lg)
+            points.append(p[:, :n_c])
+        return torch.cat(logits, dim=1), torch.cat(points, dim=1)
+
     def forward(self, batch: dict) -> dict:
         cfg = self.cfg
         sensor = batch["sensor"]
@@ -128,11 +162,14 @@ class PriorMaskMap(nn.Module):
                 pace_logits = self.pace(f_bev, stem, raster)  # (B, 3, H, W)
                 probs = pace_logits.softmax(dim=1)
                 keep = cmask_cells(probs.detach(), cfg.tau_occ)  # (B, H, W) Eq. 5-6
-                tokens = [self.dpqg.raster_tokens(raster, keep)]
+                raster_tokens = self.dpqg.raster_tokens(raster, keep)
+                tokens = [raster_tokens]
                 if cfg.use_vector_prior:
-                    pts = batch["prior_pts"].to(sensor.dtype)
+                    n_net = cfg.num_prior_instances
+                    pts_all = batch["prior_pts"].to(sensor.dtype)  # (B, N_in, M, 2): N_in may exceed N
+                    cls_all, valid_all = batch["prior_cls"].long(), batch["prior_valid"].bool()
+                    pts, cls_p, valid_p = pts_all[:, :n_net], cls_all[:, :n_net], valid_all[:, :n_net]
                     point_keep = sample_cells(keep, pts)  # (B, N, M)
-                    cls_p, valid_p = batch["prior_cls"].long(), batch["prior_valid"].bool()
                     tokens.append(self.dpqg.vector_tokens(pts, cls_p, valid_p, point_keep))
                     if self.anchored:
                         anchors = self._anchors(queries, tokens[-1][0], pts, cls_p, valid_p)
@@ -152,6 +189,10 @@ class PriorMaskMap(nn.Module):
         q = cfg.num_queries
         one = [{"pred_logits": lg[:, :q], "pred_pts": p[:, :q]} for lg, p in layers]
         out.update(one[-1])
+        if self.anchored and not self.training and batch["prior_pts"].shape[1] > cfg.num_prior_instances:
+            extra_logits, extra_pts = self._later_chunks(batch, keep, raster_tokens, ctx)
+            out["pred_logits"] = torch.cat([out["pred_logits"], extra_logits], dim=1)
+            out["pred_pts"] = torch.cat([out["pred_pts"], extra_pts], dim=1)
         out["aux"] = one[:-1]
         out["one2many"] = None
         if use_o2m:
@@ -171,17 +212,20 @@ def postprocess(
     """outputs -> per sample a list of (cls, pts_ego (P, 2) metres, score), best first.
 
     MapTR's decoding: sigmoid scores of all (query, class) pairs, the top Q of them (so one query may
-    appear with two classes); pairs scoring below score_threshold are dropped.
+    appear with two classes); pairs scoring below score_threshold are dropped. Q is per frame: the
+    queries plus one output per prior instance past the network's N (`_later_chunks`).
     """
     logits, pts = outputs["pred_logits"], outputs["pred_pts"]  # (B, Q, K), (B, Q, P, 2)
     b, q, k = logits.shape
     scores = logits.sigmoid().reshape(b, q * k)
     top, idx = scores.topk(q, dim=1)  # (B, Q)
+    real = (logits > NO_QUERY_LOGIT / 2).reshape(b, q * k)  # (B, Q*K): not a padding instance's output
+    n_real = (logits > NO_QUERY_LOGIT / 2).any(dim=2).sum(dim=1).tolist()  # (B,) outputs standing for a query
     result = []
     for i in range(b):
         dets = []
-        for s, j in zip(top[i].tolist(), idx[i].tolist()):
-            if s < score_threshold:
+        for s, j in zip(top[i, : n_real[i]].tolist(), idx[i, : n_real[i]].tolist()):
+            if s < score_threshold or not real[i, j]:
                 continue
             dets.append((j % k, grid.denormalize(pts[i, j // k].double().cpu().numpy()), float(s)))
         result.append(dets)

@@ -92,8 +92,8 @@ def test_prior_raster_shows_every_prior_line_not_only_the_nearest_n():
     from mapstore.window import EgoVector
 
     vecs = [EgoVector(element_id=f"e{k}", cls=c, pts=p) for k, (c, p) in enumerate(prior)]
-    inp = prior_inputs(vecs, InferConfig(max_prior=5))
-    assert inp["prior_valid"].sum() == 5
+    inp = prior_inputs(vecs, InferConfig(max_prior=5, prior_capacity=8))
+    assert inp["prior_valid"].sum() == 8  # the 8 nearest slots, examined 5 at a time
     np.testing.assert_array_equal(inp["prior_raster"], s["prior_raster"])
 
 

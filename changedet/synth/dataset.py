@@ -53,6 +53,10 @@ class DatasetConfig:
     bias_ratio: float = 0.6  # paper: corruption ratio 0.6 for training and evaluation
     train_biases: tuple[str, ...] = TOPOLOGY_BIASES  # paper: type drawn uniformly per sample
     max_prior: int = 35  # paper: N = 35 prior instances
+    # ours: evaluation frames carry up to this many prior instances (nearest first); the network examines
+    # them in chunks of max_prior (models.priormaskmap `_later_chunks`), so a dense real-map frame's
+    # prior is not cut to its 35 nearest lines. Training frames carry max_prior, as the paper trains.
+    eval_prior_capacity: int = 70
     num_points: int = 20  # paper / MapTR: 20 points per vector
     max_gt: int = 50  # ours: = the model's 50 one-to-one queries (Hungarian needs Q >= K)
     min_gt: int = 2  # ours: frames with fewer true vectors are skipped (empty streets teach little)
@@ -403,22 +407,29 @@ def make_prior(true_vectors: list[tuple[int, np.ndarray]], bias: str, rng: np.ra
     return [(c, p) for c, p in prior if len(p) >= 2]
 
 
-def _clip_prior(prior: list[tuple[int, np.ndarray]], n_max: int) -> list[tuple[int, np.ndarray]]:
-    if len(prior) <= n_max:
+def nearest_first(prior: list, n_network: int, capacity: int) -> list:
+    """A frame's prior instances for the network: when there are more than the network's N
+    (n_network), nearest to the ego vehicle first (so the first chunk is the N nearest, as in
+    training); at most `capacity` of them. Items are (cls, (P, 2) ego metres)."""
+    if len(prior) <= n_network:
         return prior
     d = [float(np.min(np.hypot(p[:, 0], p[:, 1]))) for _, p in prior]
-    return [prior[k] for k in np.argsort(d, kind="stable")[:n_max]]
+    return [prior[k] for k in np.argsort(d, kind="stable")[:capacity]]
 
 
 def make_sample(frames: BaseFrames, i: int, prior: list[tuple[int, np.ndarray]], cfg: DatasetConfig = DatasetConfig(),
-                grid: BEVGrid = DEFAULT_GRID) -> dict:
-    """Frame i with a prior -> numpy arrays of one sample (model tensor interface, no batch axis)."""
+                grid: BEVGrid = DEFAULT_GRID, capacity: int | None = None) -> dict:
+    """Frame i with a prior -> numpy arrays of one sample (model tensor interface, no batch axis).
+
+    capacity: prior instance slots (default cfg.max_prior, the network's N; evaluation sets use
+    cfg.eval_prior_capacity)."""
     truth = frames.true_vectors(i)
+    n_slots = cfg.max_prior if capacity is None else capacity
     raster_prior = prior  # M_R shows every prior vector in range: a raster has no instance limit
-    prior = _clip_prior(prior, cfg.max_prior)  # the vector prior (DPQG tokens, anchors): the N nearest
-    pp = np.zeros((cfg.max_prior, cfg.num_points, 2), np.float32)  # (N, M, 2) normalised
-    pc = np.zeros(cfg.max_prior, np.int64)
-    pv = np.zeros(cfg.max_prior, bool)
+    prior = nearest_first(prior, cfg.max_prior, n_slots)  # the vector prior (DPQG tokens, anchors)
+    pp = np.zeros((n_slots, cfg.num_points, 2), np.float32)  # (N_slots, M, 2) normalised
+    pc = np.zeros(n_slots, np.int64)
+    pv = np.zeros(n_slots, bool)
     for k, (c, p) in enumerate(prior):
         pp[k] = np.clip(grid.normalize(_to_n_points(p, cfg.num_points)), 0.0, 1.0)
         pc[k], pv[k] = c, True
@@ -472,7 +483,8 @@ class FrameSet:
         return make_prior(self.frames.true_vectors(i), self.bias, rng, self.cfg)
 
     def sample(self, i: int, epoch: int = 0) -> dict:
-        return make_sample(self.frames, i, self.prior(i, epoch), self.cfg, self.grid)
+        capacity = self.cfg.max_prior if self.bias == "train" else self.cfg.eval_prior_capacity
+        return make_sample(self.frames, i, self.prior(i, epoch), self.cfg, self.grid, capacity)
 
     def batches(self, batch_size: int, shuffle: bool, epoch: int = 0) -> Iterator[dict]:
         """One pass over the set as collated batches (shuffled by (seed, epoch) when asked)."""
