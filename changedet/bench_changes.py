@@ -359,7 +359,9 @@ def score(scenario, prior, current, lanes, patches, detected: set[int], traversa
     ops = {k: sum(op.kind == k for p in applied for op in p.ops) for k in ("add", "retire", "replace")}
     return {
         "changes": per_change,
-        "tiles": tiles.to_dict() | {"truth": len(truth), "ignored": len(ignore), "detected": len(detected)},
+        "tiles": tiles.to_dict() | {"truth": len(truth), "ignored": len(ignore), "detected": len(detected),
+                                    "truth_ids": sorted(truth), "ignored_ids": sorted(ignore),
+                                    "observed_ids": sorted(observed)},
         "tiles_ungraded_truth": tiles_area.to_dict() | {"truth": len(area_truth), "ignored": len(area_ignore)},
         "events": events.to_dict(),
         "false_updates": {"share": fu, "modified_tiles": len(modified),

@@ -125,6 +125,9 @@ def test_procedural_scenario_with_the_oracle():
     assert kinds == ["delete_crosswalk", "lane_geometry_change"]
     assert all(c["traversals_planned"] >= 3 for c in res["changes"])
     assert res["tiles"]["f1"] >= 0.98, res["tiles"]
+    t = res["tiles"]  # the tile ids behind the counts, for re-scoring a kept store (bench_decision_calibration)
+    assert len(t["truth_ids"]) == t["truth"] and len(t["observed_ids"]) >= t["detected"]
+    assert not set(t["ignored_ids"]) & set(t["truth_ids"])
     assert res["events"]["recall"] == 1.0
     rt = res["retired_truly_removed"]
     assert rt["removed_in_truth"] == 1 and rt["retired"] == 1  # the deleted crosswalk is retired
