@@ -10,7 +10,8 @@ the test set and choose nothing):
 2. every kept store re-decided for each pair of floors on the grid (`changedet.decide.decide_tiles`),
    scoring the `changed` tiles against the scenario's truth tiles (those the metrics grade);
 3. the recommended pair: no truly unchanged tile `changed` in any run, then the most true tiles
-   found, then the lowest floors. Also printed: the share of unchanged rows that vote at each pair.
+   found, then the fewest votes from unchanged tiles, then the lowest floors. Also printed: the
+   share of unchanged rows that vote at each pair.
 
     .venv/bin/python -m bench.bench_decision_calibration [--worlds osm:helsinki,osm:kotka]
         [--checkpoint CKPT] [--random-drives 8] [--workdir D] [--json-out F]
@@ -90,9 +91,11 @@ def sweep(runs: list[dict]) -> list[dict]:
 
 
 def recommend(rows: list[dict]) -> dict:
-    """No false `changed` tile, then the most true ones, then the lowest floors."""
+    """No false `changed` tile, then the most true ones, then the fewest noise votes on unchanged
+    tiles (each one moves a tile toward `suspect`), then the lowest floors."""
     clean = [r for r in rows if r["fp"] == 0] or rows
-    return min(clean, key=lambda r: (r["fp"], -r["tp"], r["vote_share"], r["min_err_mass"]))
+    return min(clean, key=lambda r: (r["fp"], -r["tp"], r["unchanged_rows_voting"], r["vote_share"],
+                                     r["min_err_mass"]))
 
 
 def main() -> None:

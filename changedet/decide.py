@@ -100,26 +100,24 @@ class DecisionConfig:
 NETWORK_SOURCES = ("model", "pgmapnet")  # frame sources whose PACE comes from the network (changedet.infer, pg_source)
 
 # Decisions for network frames (PriorMaskMap PACE), calibrated on the TRAINING geography only (the validation
-# maps in shared/data are the test set and were not used). The network's erroneous probability on UNCHANGED
-# tiles is far above the oracle's (~0): over 672 voting (tile, traversal) rows of unchanged tiles (osm:helsinki
-# and osm:kotka, no-change runs with 3 nights x 8 random drives, and the unchanged tiles of 8-change runs with
-# 3 nights x (8 + 2) drives, seed 0), the erroneous share has median ~0.01, 90th percentile 0.04-0.10 and 99th
-# 0.12-0.28, the erroneous mass 90th percentile 3-8 and 99th 12-19 cell-equivalents; with the oracle floors
-# (0.04 / 4) 14 % of those rows vote "changed" (the vote model assumes 5 %) and 2 unchanged tiles became
-# `changed`. The changed tiles of the same runs mostly stay inside that noise (median share 0.02): only a change
-# with share >= 0.11 and mass >= 18 stands out. Among the floors that leave no unchanged training tile
-# `changed`, these keep the most detections (1 of 25 truth tiles; 2 with the oracle floors) with the fewest
-# noise votes (1.3 % of unchanged rows, ~99 % below the floor). Measured with
-#   run_change_benchmark("osm:helsinki", 0, 3, 0, "model", ChangeBenchConfig(random_drives_per_night=8,
-#       night=NightConfig(auto_apply=False)), workdir=D)   (also osm:kotka; and 8 changes, 2 random drives)
-# (= `changedet bench changes ... --random-drives 8 --frames model --keep D` without the auto-apply, so no
-# patch resets evidence), then the kept store's `tile_traversals` re-decided over a grid of floors.
+# maps in shared/data are the test set and were not used), for the shipped checkpoint (4,885 steps):
+#   .venv/bin/python -m bench.bench_decision_calibration --json-out data/calibration.json
+# (osm:helsinki and osm:kotka; per world a no-change run with 3 nights x 8 random drives and an 8-change run,
+# seed 0, auto-apply off so no patch resets evidence; the kept stores re-decided over a grid of floors).
+# The network's erroneous signal on UNCHANGED tiles is far above the oracle's (~0): with the oracle floors
+# (0.04 / 4) 15.7 % of the unchanged tiles' (tile, traversal) rows vote "changed" (the vote model assumes 5 %)
+# and 5 unchanged tiles became `changed`; the 25 truly changed tiles of the change runs mostly stay inside that
+# noise. The erroneous MASS separates better than the share: every pair with min_err_mass 20 leaves no
+# unchanged training tile `changed` and finds 1 of the 25; at 15, 1 false `changed` tile remains (the previous
+# checkpoint's preset, 0.12 / 15). Among the pairs without a false tile and with the most true ones, this one
+# has the fewest noise votes (0.7 % of unchanged rows), then the lowest floors (docs/results.md
+# "Decisions calibrated for network frames").
 MODEL_DECISION = DecisionConfig(
-    vote_share=0.12,  # erroneous share: the unchanged rows' 98th-99th percentile (0.04: their ~75th)
-    min_err_mass=15.0,  # erroneous mass (cell-equivalents, ~3.8 m^2): the unchanged rows' ~99th percentile
-    err_cell_level=0.5,  # the no-vote cap changed no decision at 0.5 / 0.6 / 0.7 on those runs: kept
+    vote_share=0.10,  # erroneous share; 0.10-0.15 give the same decisions at this mass floor (0.04: 1.1 % noise votes)
+    min_err_mass=20.0,  # erroneous mass (cell-equivalents, 5 m^2): below it 1-5 unchanged training tiles turn `changed`
+    err_cell_level=0.5,  # the cell level of the no-vote cap: unchanged from the oracle's
     # hit / false-alarm rates stay the oracle's: with these floors the measured false-alarm rate per vote is
-    # ~0.013 (< the 0.05 assumed), so each vote is weighed conservatively
+    # ~0.007 (< the 0.05 assumed), so each vote is weighed conservatively
 )
 # Whether runs on network frames decide with MODEL_DECISION by default (`default_decision`). On, as a product
 # rule: a missed change leaves the prior as it was (later nights add evidence), a false update corrupts it. On the
