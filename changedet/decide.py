@@ -121,10 +121,9 @@ MODEL_DECISION = DecisionConfig(
 )
 # Whether runs on network frames decide with MODEL_DECISION by default (`default_decision`). On, as a product
 # rule: a missed change leaves the prior as it was (later nights add evidence), a false update corrupts it. On the
-# real maps (the test set, docs/results.md "Decisions calibrated for network frames") the preset never raised
-# false updates (0 / 5.1 / 2.8 / 2.5 % -> 0 / 2.6 / 2.8 / 2.5 % on AV2 adcf / 7fab / 3bff and Lanelet2) and
-# the no-change control went from 2 applied patches to none, at a recall cost (tile F1 0.56 / 0.53 / 0.53 / 0.80
-# -> 0.60 / 0.29 / 0.55 / 0.46). The thresholds were chosen on the training worlds only; this switch is policy.
+# real maps (the test set, docs/results.md "Third session") with the shipped checkpoint, tile F1 is 0.67 / 0.25 /
+# 0.50 / 0.57 (AV2 adcf / 7fab / 3bff, Lanelet2) and false updates 0 / 5.1 / 5.6 / 0 %; the no-change control
+# still gets 2 patches applied (5.1 %). The thresholds were chosen on the training worlds only; this switch is policy.
 NETWORK_PRESET_BY_DEFAULT = True
 
 
