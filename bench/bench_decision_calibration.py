@@ -59,34 +59,40 @@ def scenario_runs(worlds: list[str], checkpoint: str | None, random_drives: int,
     return runs
 
 
-def unchanged_vote_share(store: MapStore, unchanged: set[int], vote_share: float, err_mass: float) -> float:
-    """Share of the unchanged tiles' valid (tile, traversal) rows that vote "changed" at these floors."""
+def unchanged_rows(store: MapStore, unchanged: set[int]) -> dict[str, np.ndarray]:
+    """The unchanged tiles' (tile, traversal) rows: cells_observed, err_mass, rel_mass, each (R,)."""
     tab = store.con.execute(sql_files.read_sql("queries/evidence_tile_traversals.sql"), {"region": REGION}).fetchnumpy()
     keep = np.isin(np.asarray(tab["tile_id"], dtype=np.int64), list(unchanged))
+    return {k: np.asarray(tab[k])[keep] for k in ("cells_observed", "err_mass", "rel_mass")}
+
+
+def vote_share_of(rows: dict[str, np.ndarray], vote_share: float, err_mass: float) -> float:
+    """Share of the valid rows that vote "changed" at these floors."""
     cfg = replace(MODEL_DECISION, vote_share=vote_share, min_err_mass=err_mass)
-    votes, valid = traversal_votes(np.asarray(tab["cells_observed"])[keep], np.asarray(tab["err_mass"])[keep],
-                                   np.asarray(tab["rel_mass"])[keep], cfg)
+    votes, valid = traversal_votes(rows["cells_observed"], rows["err_mass"], rows["rel_mass"], cfg)
     return float((votes & valid).sum() / max(1, valid.sum()))
 
 
 def sweep(runs: list[dict]) -> list[dict]:
     """Every (vote_share, min_err_mass) pair on the grid, scored over all runs."""
+    noise_rows = []
+    for r in runs:  # the evidence does not change with the floors: read it once per run
+        with MapStore.open(r["store"]) as store:
+            noise_rows.append(unchanged_rows(store, r["observed"] - r["truth"] - r["ignored"]))
     rows = []
     for share, mass in itertools.product(VOTE_SHARES, ERR_MASSES):
         cfg = replace(MODEL_DECISION, vote_share=share, min_err_mass=mass)
         tp = fp = fn = 0
-        noise = []
         for r in runs:
             with MapStore.open(r["store"]) as store:
                 decide_tiles(store, REGION, cfg)
                 changed = tiles_in_state(store, REGION, "changed") - r["ignored"]
-                unchanged = r["observed"] - r["truth"] - r["ignored"]
-                noise.append(unchanged_vote_share(store, unchanged, share, mass))
             tp += len(changed & r["truth"])
             fp += len(changed - r["truth"])
             fn += len(r["truth"] - changed)
+        noise = np.mean([vote_share_of(n, share, mass) for n in noise_rows])
         rows.append({"vote_share": share, "min_err_mass": mass, "tp": tp, "fp": fp, "fn": fn,
-                     "unchanged_rows_voting": round(float(np.mean(noise)), 4)})
+                     "unchanged_rows_voting": round(float(noise), 4)})
     return rows
 
 

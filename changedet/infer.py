@@ -43,10 +43,9 @@ from changedet.evidence import EvidenceConfig, TraversalEvidence, traversal_evid
 from changedet.frame_outputs import FrameOutputs, FrameVector
 from changedet.logs import DriveLog, LogError, read_ground_truth, read_log
 from changedet.paths import ROOT
-from changedet.synth.dataset import nearest_first
 from mapstore.elements import MapElement
 from mapstore.window import WindowIndex
-from models.bev import DEFAULT_GRID, NUM_POINTS, rasterize, resample_polyline
+from models.bev import DEFAULT_GRID, NUM_POINTS, nearest_first, rasterize, resample_polyline
 
 DEFAULT_CHECKPOINT = ROOT / "models" / "weights" / "priormaskmap_tiny.pt"
 FRAME_SOURCES = ("model", "oracle")

@@ -113,3 +113,13 @@ def resample_polyline(pts: np.ndarray, n: int = NUM_POINTS) -> np.ndarray:
         return np.repeat(pts[:1], n, axis=0)
     t = np.linspace(0.0, s[-1], n)
     return np.stack([np.interp(t, s, pts[:, 0]), np.interp(t, s, pts[:, 1])], axis=-1)
+
+
+def nearest_first(prior: list, n_network: int, capacity: int) -> list:
+    """A frame's prior instances for the network: when there are more than the network's N
+    (n_network), nearest to the ego vehicle first (so the first chunk is the N nearest, as in
+    training); at most `capacity` of them. Items are (cls, (P, 2) ego metres)."""
+    if len(prior) <= n_network:
+        return prior
+    d = [float(np.min(np.hypot(p[:, 0], p[:, 1]))) for _, p in prior]
+    return [prior[k] for k in np.argsort(d, kind="stable")[:capacity]]

@@ -5,8 +5,8 @@ Inputs (dict of tensors, batch B; see docs/model.md):
   prior_valid (B, N) bool; prior_raster (B, 3, 200, 100); in training also gt_raster (B, 3, 200, 100)
   (PACE mixing, Eq. 3) - "noprior" needs only sensor.
 Outputs (dict):
-  pred_logits (B, Q, 3); pred_pts (B, Q, P, 2) normalised (in evaluation with N_in > N prior instances:
-  Q + N_in - N outputs, the extra ones from anchored passes over the later instances, `_later_chunks`); seg_logits (B, 3, 200, 100);
+  pred_logits (B, Q, 3); pred_pts (B, Q, P, 2) normalised (in evaluation with more than N valid prior
+  instances: more outputs, the extra ones from anchored passes over the later instances, `_later_chunks`); seg_logits (B, 3, 200, 100);
   pace_logits (B, 3, 200, 100) [reliable, erroneous, empty] and beta (B, 1, 200, 100) - None for the
   baselines; prior_raster_used (B, 3, 200, 100) the raster the network saw (mixed in training);
   aux: list of {pred_logits, pred_pts} of the earlier decoder layers; one2many: the same for the
@@ -104,7 +104,8 @@ class PriorMaskMap(nn.Module):
         gets its own anchored decoder pass over the same BEV context, PACE and raster tokens.
 
         keep (B, H, W) C_mask cells; ctx (B, C, h, w) -> extra logits (B, E, K), points (B, E, P, 2): one
-        output per instance past the first N (E = N_in - N); padding instances get NO_QUERY_LOGIT.
+        output per slot of the chunks past the first N that hold an instance in some sample (slots are
+        filled nearest first, so the chunks stop at the first empty one); padding slots get NO_QUERY_LOGIT.
         """
         cfg = self.cfg
         n_net, q = cfg.num_prior_instances, cfg.num_queries
@@ -116,9 +117,7 @@ class PriorMaskMap(nn.Module):
             pts, cls_p, valid_p = pts_all[:, a : a + n_net], cls_all[:, a : a + n_net], valid_all[:, a : a + n_net]
             n_c = pts.shape[1]
             if not valid_p.any():
-                logits.append(torch.full((b, n_c, cfg.num_classes), NO_QUERY_LOGIT, dtype=ctx.dtype, device=ctx.device))
-                points.append(pts)
-                continue
+                break
             vec = self.dpqg.vector_tokens(pts, cls_p, valid_p, sample_cells(keep, pts))
             queries = self.inst_queries.weight[:q][None].expand(b, -1, -1)  # (B, Q, C)
             anchors = self._anchors(queries, vec[0], pts, cls_p, valid_p)
@@ -189,7 +188,7 @@ class PriorMaskMap(nn.Module):
         q = cfg.num_queries
         one = [{"pred_logits": lg[:, :q], "pred_pts": p[:, :q]} for lg, p in layers]
         out.update(one[-1])
-        if self.anchored and not self.training and batch["prior_pts"].shape[1] > cfg.num_prior_instances:
+        if self.anchored and not self.training and batch["prior_valid"][:, cfg.num_prior_instances :].any():
             extra_logits, extra_pts = self._later_chunks(batch, keep, raster_tokens, ctx)
             out["pred_logits"] = torch.cat([out["pred_logits"], extra_logits], dim=1)
             out["pred_pts"] = torch.cat([out["pred_pts"], extra_pts], dim=1)

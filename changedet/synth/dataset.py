@@ -37,7 +37,7 @@ from changedet.synth.sensor import SensorConfig, dashed_flags, render_frame
 from changedet.synth.segments import SegmentConfig, segment_world
 from changedet.synth.world import World
 from mapstore.window import WindowIndex
-from models.bev import DEFAULT_GRID, BEVGrid, rasterize
+from models.bev import DEFAULT_GRID, BEVGrid, nearest_first, rasterize
 
 # Evaluation bias sets (CLI --bias): "mixed" draws one topology type per frame; "clean" = the true map
 # as prior (upper bound); "none" = no prior at all (empty prior: zero raster, no valid instance).
@@ -325,15 +325,16 @@ def cached_frames(source: str | Path, n_frames: int, seed: int, cfg: DatasetConf
     folder = cache_dir() / f"{Path(str(source)).name.replace(':', '_')}-{key}"
     folder.mkdir(parents=True, exist_ok=True)
     parts = []
+    world_ready = False
     n_shards = -(-n_frames // cfg.shard_size)
     for s in range(n_shards):
         n = min(cfg.shard_size, n_frames - s * cfg.shard_size)
         path = folder / f"shard{s:04d}_n{n}.npz"
         if not path.exists():
-            if world is None:
-                world = load_world(source)
-                if segments is not None:
-                    world = segment_world(world, segments)
+            if not world_ready:  # load and cut the world once, and only when a shard must be generated
+                world = load_world(source) if world is None else world
+                world = segment_world(world, segments) if segments is not None else world
+                world_ready = True
             rng = np.random.default_rng([seed, s])
             generate_frames(world, n, rng, cfg, grid=grid).to_npz(path)
             if progress:
@@ -360,8 +361,7 @@ def build_split(split: str, n_frames: int, seed: int, bias: str = "train", cfg: 
                 worlds = procedural_worlds(cfg)
                 for k, m in enumerate(_split_counts(n, np.ones(len(worlds)))):
                     if m:
-                        world = worlds[k] if cfg.train_segments is None else segment_world(worlds[k], cfg.train_segments)
-                        parts.append(cached_frames(f"procedural:{k}", m, seed, cfg, world, progress, grid,
+                        parts.append(cached_frames(f"procedural:{k}", m, seed, cfg, worlds[k], progress, grid,
                                                    cfg.train_segments))
             else:
                 parts.append(cached_frames(name, n, seed, cfg, None, progress, grid, cfg.train_segments))
@@ -405,16 +405,6 @@ def make_prior(true_vectors: list[tuple[int, np.ndarray]], bias: str, rng: np.ra
         raise ValueError(f"unknown bias {bias!r}; expected 'train' or one of {', '.join(EVAL_BIASES)}")
     prior, _ = biased_prior(true_vectors, kind, cfg.bias_ratio, rng)
     return [(c, p) for c, p in prior if len(p) >= 2]
-
-
-def nearest_first(prior: list, n_network: int, capacity: int) -> list:
-    """A frame's prior instances for the network: when there are more than the network's N
-    (n_network), nearest to the ego vehicle first (so the first chunk is the N nearest, as in
-    training); at most `capacity` of them. Items are (cls, (P, 2) ego metres)."""
-    if len(prior) <= n_network:
-        return prior
-    d = [float(np.min(np.hypot(p[:, 0], p[:, 1]))) for _, p in prior]
-    return [prior[k] for k in np.argsort(d, kind="stable")[:capacity]]
 
 
 def make_sample(frames: BaseFrames, i: int, prior: list[tuple[int, np.ndarray]], cfg: DatasetConfig = DatasetConfig(),
