@@ -9,12 +9,14 @@ the test set and choose nothing):
    per world, a no-change run (3 nights x `--random-drives` drives) and an 8-change run;
 2. every kept store re-decided for each pair of floors on the grid (`changedet.decide.decide_tiles`),
    scoring the `changed` tiles against the scenario's truth tiles (those the metrics grade);
-3. the recommended pair: no truly unchanged tile `changed` in any run, then the most true tiles
+   (stage 1, vector votes off), then stage 2: the vector floors (`vec_min_m`, `vec_share`,
+   changedet.vector_evidence) beside stage 1's pair and with the erroneous votes off;
+3. the recommended floors: no truly unchanged tile `changed` in any run, then the most true tiles
    found, then the fewest votes from unchanged tiles, then the lowest floors. Also printed: the
-   share of unchanged rows that vote at each pair.
+   share of unchanged rows that vote at each setting. `--reuse` re-decides the kept stores.
 
     .venv/bin/python -m bench.bench_decision_calibration [--worlds osm:helsinki,osm:kotka]
-        [--checkpoint CKPT] [--random-drives 8] [--workdir D] [--json-out F]
+        [--checkpoint CKPT] [--random-drives 8] [--workdir D] [--json-out F] [--reuse]
 """
 
 from __future__ import annotations
@@ -36,8 +38,12 @@ from mapstore.store import MapStore
 
 VOTE_SHARES = (0.04, 0.06, 0.08, 0.10, 0.12, 0.15, 0.20)  # grid around the oracle's 0.04 and the old preset's 0.12
 ERR_MASSES = (4.0, 8.0, 12.0, 15.0, 20.0, 30.0)  # cell-equivalents (0.25 m^2 each)
+VEC_METRES = (5.0, 10.0, 15.0, 20.0, 30.0, 45.0)  # metres of disagreement (a crossing's outline is ~28 m)
+VEC_SHARES = (0.0, 0.1, 0.2, 0.3, 0.5)  # ... over the prior + new length the drive saw well in the tile
+PACE_OFF = 1.0  # vote_share no row reaches: stage 2 also scores the vector votes alone
 N_CHANGES = 8  # changes in each world's change run (the issue's test mix size on Lanelet2)
 TRAVERSALS = 3  # traversals per change (issue 6: >= 3)
+RUNS_FILE = "runs.json"  # the kept runs' truth / observed tiles, beside their stores
 
 
 def scenario_runs(worlds: list[str], checkpoint: str | None, random_drives: int, workdir: Path) -> list[dict]:
@@ -56,32 +62,54 @@ def scenario_runs(worlds: list[str], checkpoint: str | None, random_drives: int,
                      "observed": set(t["observed_ids"]), "seconds": round(time.perf_counter() - t0, 1)})
         print(f"[calibration] {world}, {n_changes} changes: {len(t['truth_ids'])} truth tiles, "
               f"{len(t['observed_ids'])} observed, {runs[-1]['seconds']} s", flush=True)
+    (workdir / RUNS_FILE).write_text(json.dumps([_jsonable(r) for r in runs], indent=2))
+    return runs
+
+
+def _jsonable(run: dict) -> dict:
+    return {k: (sorted(v) if isinstance(v, set) else v) for k, v in run.items()}
+
+
+def load_runs(workdir: Path) -> list[dict]:
+    """The runs an earlier call kept under workdir (`--reuse`): re-decide them without re-driving."""
+    path = workdir / RUNS_FILE
+    if not path.exists():
+        raise SystemExit(f"--reuse: {path} does not exist (run once without --reuse first)")
+    runs = json.loads(path.read_text())
+    for r in runs:
+        for k in ("truth", "ignored", "observed"):
+            r[k] = set(r[k])
     return runs
 
 
 def unchanged_rows(store: MapStore, unchanged: set[int]) -> dict[str, np.ndarray]:
-    """The unchanged tiles' (tile, traversal) rows: cells_observed, err_mass, rel_mass, each (R,)."""
+    """The unchanged tiles' (tile, traversal) rows: the columns `traversal_votes` reads, each (R,)."""
     tab = store.con.execute(sql_files.read_sql("queries/evidence_tile_traversals.sql"), {"region": REGION}).fetchnumpy()
     keep = np.isin(np.asarray(tab["tile_id"], dtype=np.int64), list(unchanged))
-    return {k: np.asarray(tab[k])[keep] for k in ("cells_observed", "err_mass", "rel_mass")}
+    return {k: np.asarray(tab[k])[keep] for k in ("cells_observed", "err_mass", "rel_mass", "vec_prior_m",
+                                                    "vec_missing_m", "vec_new_m")}
 
 
-def vote_share_of(rows: dict[str, np.ndarray], vote_share: float, err_mass: float) -> float:
-    """Share of the valid rows that vote "changed" at these floors."""
-    cfg = replace(MODEL_DECISION, vote_share=vote_share, min_err_mass=err_mass)
-    votes, valid = traversal_votes(rows["cells_observed"], rows["err_mass"], rows["rel_mass"], cfg)
+def noise_vote_share(rows: dict[str, np.ndarray], cfg) -> float:
+    """Share of the valid rows that vote "changed" under `cfg`."""
+    votes, valid = traversal_votes(rows["cells_observed"], rows["err_mass"], rows["rel_mass"], cfg,
+                                   vectors=(rows["vec_prior_m"], rows["vec_missing_m"], rows["vec_new_m"]))
     return float((votes & valid).sum() / max(1, valid.sum()))
 
 
-def sweep(runs: list[dict]) -> list[dict]:
-    """Every (vote_share, min_err_mass) pair on the grid, scored over all runs."""
+def _floors(cfg) -> dict:
+    return {"vote_share": cfg.vote_share, "min_err_mass": cfg.min_err_mass, "vec_min_m": cfg.vec_min_m,
+            "vec_share": cfg.vec_share}
+
+
+def sweep(runs: list[dict], configs: list) -> list[dict]:
+    """Every DecisionConfig in `configs` scored over all runs (tp / fp / fn of `changed` tiles)."""
     noise_rows = []
     for r in runs:  # the evidence does not change with the floors: read it once per run
         with MapStore.open(r["store"]) as store:
             noise_rows.append(unchanged_rows(store, r["observed"] - r["truth"] - r["ignored"]))
     rows = []
-    for share, mass in itertools.product(VOTE_SHARES, ERR_MASSES):
-        cfg = replace(MODEL_DECISION, vote_share=share, min_err_mass=mass)
+    for cfg in configs:
         tp = fp = fn = 0
         for r in runs:
             with MapStore.open(r["store"]) as store:
@@ -90,9 +118,8 @@ def sweep(runs: list[dict]) -> list[dict]:
             tp += len(changed & r["truth"])
             fp += len(changed - r["truth"])
             fn += len(r["truth"] - changed)
-        noise = np.mean([vote_share_of(n, share, mass) for n in noise_rows])
-        rows.append({"vote_share": share, "min_err_mass": mass, "tp": tp, "fp": fp, "fn": fn,
-                     "unchanged_rows_voting": round(float(noise), 4)})
+        noise = np.mean([noise_vote_share(n, cfg) for n in noise_rows])
+        rows.append(_floors(cfg) | {"tp": tp, "fp": fp, "fn": fn, "unchanged_rows_voting": round(float(noise), 4)})
     return rows
 
 
@@ -101,7 +128,37 @@ def recommend(rows: list[dict]) -> dict:
     tiles (each one moves a tile toward `suspect`), then the lowest floors."""
     clean = [r for r in rows if r["fp"] == 0] or rows
     return min(clean, key=lambda r: (r["fp"], -r["tp"], r["unchanged_rows_voting"], r["vote_share"],
-                                     r["min_err_mass"]))
+                                     r["min_err_mass"], r["vec_min_m"] or 0.0, r["vec_share"]))
+
+
+def pace_grid() -> list:
+    """Stage 1: the erroneous-share / mass floors alone (vector votes off)."""
+    return [replace(MODEL_DECISION, vote_share=a, min_err_mass=b, vec_min_m=None)
+            for a, b in itertools.product(VOTE_SHARES, ERR_MASSES)]
+
+
+def vector_grid(pace: dict) -> list:
+    """Stage 2: vector floors beside stage 1's PACE floors, and with PACE votes off (vote_share 1)."""
+    out = []
+    for share in (pace["vote_share"], PACE_OFF):
+        out += [replace(MODEL_DECISION, vote_share=share, min_err_mass=pace["min_err_mass"], vec_min_m=m, vec_share=f)
+                for m, f in itertools.product(VEC_METRES, VEC_SHARES)]
+    return out
+
+
+def _floors_text(r: dict) -> str:
+    vec = f", vec_min_m {r['vec_min_m']}, vec_share {r['vec_share']}" if r["vec_min_m"] else ", vector votes off"
+    return f"vote_share {r['vote_share']}, min_err_mass {r['min_err_mass']}{vec}"
+
+
+def _table(rows: list[dict], best: dict) -> str:
+    lines = ["| vote_share | min_err_mass | vec_min_m | vec_share | tp | fp | fn | unchanged rows voting |",
+             "| --- | --- | --- | --- | --- | --- | --- | --- |"]
+    for r in rows:
+        mark = " **<-**" if r is best else ""
+        lines.append(f"| {r['vote_share']} | {r['min_err_mass']} | {r['vec_min_m'] or '-'} | {r['vec_share']} | "
+                     f"{r['tp']} | {r['fp']} | {r['fn']} | {100 * r['unchanged_rows_voting']:.1f} %{mark} |")
+    return "\n".join(lines)
 
 
 def main() -> None:
@@ -111,20 +168,23 @@ def main() -> None:
     ap.add_argument("--random-drives", type=int, default=8)
     ap.add_argument("--workdir", type=Path, default=Path("data/calibration"))
     ap.add_argument("--json-out", type=Path, default=None)
+    ap.add_argument("--reuse", action="store_true", help="re-decide the stores an earlier run kept in --workdir")
     args = ap.parse_args()
-    runs = scenario_runs([w for w in args.worlds.split(",") if w], args.checkpoint, args.random_drives, args.workdir)
-    rows = sweep(runs)
+    runs = (load_runs(args.workdir) if args.reuse else
+            scenario_runs([w for w in args.worlds.split(",") if w], args.checkpoint, args.random_drives, args.workdir))
+    stage1 = sweep(runs, pace_grid())
+    pace = recommend(stage1)
+    print("\nstage 1 (erroneous share and mass, vector votes off):\n" + _table(stage1, pace), flush=True)
+    stage2 = sweep(runs, vector_grid(pace))
+    rows = stage1 + stage2
     best = recommend(rows)
-    print("\n| vote_share | min_err_mass | tp | fp | fn | unchanged rows voting |\n| --- | --- | --- | --- | --- | --- |")
-    for r in rows:
-        mark = " **<-**" if r is best else ""
-        print(f"| {r['vote_share']} | {r['min_err_mass']} | {r['tp']} | {r['fp']} | {r['fn']} | "
-              f"{100 * r['unchanged_rows_voting']:.1f} %{mark} |")
-    print(f"\nrecommended: vote_share {best['vote_share']}, min_err_mass {best['min_err_mass']} "
-          f"(tp {best['tp']}, fp {best['fp']}, fn {best['fn']})")
+    print("\nstage 2 (vector votes):\n" + _table(stage2, best))
+    print(f"\nrecommended: {_floors_text(best)} (tp {best['tp']}, fp {best['fp']}, fn {best['fn']}); "
+          f"PACE alone: {_floors_text(pace)} (tp {pace['tp']}, fp {pace['fp']})")
     if args.json_out:
-        args.json_out.write_text(json.dumps({"runs": [{k: (sorted(v) if isinstance(v, set) else v) for k, v in r.items()}
-                                                       for r in runs], "grid": rows, "recommended": best}, indent=2))
+        args.json_out.write_text(json.dumps({"runs": [_jsonable(r) for r in runs], "grid": rows, "recommended": best,
+                                             "pace_only": pace},
+                                            indent=2))
 
 
 if __name__ == "__main__":

@@ -13,11 +13,13 @@ in for the network, which is excluded). Timed per traversal:
   * cells:   `changedet.evidence.cell_evidence` (ego cells -> global cells, per-traversal means,
              tile summaries);
   * map:     `changedet.evidence.local_map` (frame vectors merged into the traversal's local map);
+  * vectors: `changedet.vector_evidence.vector_disagreement` (the local map diffed against the prior
+             near the traversal, per tile and per prior element);
   * store:   `changedet.ingest.ingest_traversals` into a fresh DuckDB file (one transaction per
              `--batch` logs: MERGE of the cell deltas, tile rows, observations, registry rows);
 
 then one `changedet.decide.decide_tiles` over the region. It prints frames/s per stage, end to end
-(cells + map + store), and the ratio end-to-end time / read time, each by wall clock and by CPU
+(cells + map + vectors + store), and the ratio end-to-end time / read time, each by wall clock and by CPU
 time of the process (all its threads, DuckDB's included): on the shared 2-core machine the wall
 clock mostly measures the other jobs, CPU time what this code costs. A warm-up ingest into a
 throwaway store comes first (the first Arrow registration in a process costs ~0.8 s, once).
@@ -39,7 +41,9 @@ from shapely.geometry import LineString, Polygon
 
 from changedet.decide import DecisionConfig, decide_tiles
 from changedet.evidence import EvidenceConfig, cell_evidence, local_map
+from changedet.infer import prior_near
 from changedet.ingest import IngestMeta, ingest_traversals
+from changedet.vector_evidence import vector_disagreement
 from changedet.metrics import tile_scores, truth_tiles
 from changedet.oracle import OracleConfig, OracleFrameSource
 from mapstore.crs import tmerc_region
@@ -66,7 +70,7 @@ def road(with_gone: bool) -> list[MapElement]:
     return els
 
 
-STAGES = ("read_once", "cells", "local_map", "store")
+STAGES = ("read_once", "cells", "local_map", "vectors", "store")
 
 
 class Clock:
@@ -126,6 +130,7 @@ def measure(args) -> dict:
             clock.run("read_once", read_once, frames)
             ev = clock.run("cells", cell_evidence, frames, ecfg)
             ev.observations = clock.run("local_map", local_map, frames, ecfg)
+            clock.run("vectors", lambda e: vector_disagreement(e, prior_near(prior_w, e), e.observations, ecfg), ev)
             n_frames += len(frames)
             n_cells += ev.cells
             n_obs += len(ev.observations)
@@ -144,7 +149,7 @@ def measure(args) -> dict:
     scores = tile_scores({d.tile_id for d in decisions if d.state == "changed"}, truth & judged,
                          ignore | (truth - judged))
     for c in (clock.wall, clock.cpu):
-        c["end_to_end"] = c["cells"] + c["local_map"] + c["store"]
+        c["end_to_end"] = c["cells"] + c["local_map"] + c["vectors"] + c["store"]
     return {
         "frames": n_frames, "traversals": args.traversals, "batch": args.batch,
         "cells_per_traversal": n_cells / args.traversals, "observations": n_obs,

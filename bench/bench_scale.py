@@ -137,7 +137,7 @@ def bulk_load(store: MapStore, cfg: ScaleConfig) -> dict:
     changed_every = max(1, n_road // n_changed)
     t = _clock()
     store.con.execute(f"""
-        INSERT INTO tile_traversals
+        INSERT INTO tile_traversals (region, tile_id, log_id, cells_observed, prior_occupied, err_mass, rel_mass, observed_at)
         SELECT '{REGION}', {tile_of("r")} AS tile_id, 'bulk-' || CAST(k AS VARCHAR), 4000, 600,
                CASE WHEN r % {changed_every} = 0 THEN 120.0 ELSE 2.0 END, 500.0,
                TIMESTAMP '{T0}' - to_days(CAST(k AS INTEGER))

@@ -12,6 +12,9 @@ The model (one tile, traversals k = 1..K that observed it well enough to vote):
   and where some traversals found cells erroneous, at most (traversals that observed those cells -
   "changed" votes) "no" votes count (`cap_no_votes`): a drive that saw most of the tile but not the
   part that changed (another lane, a turn before the new crossing) has no say about it;
+* with `vec_min_m` set (the network preset), a traversal also votes "changed" when its local map and the
+  prior disagree over at least `vec_min_m` metres (prior lines it looked at and did not see, plus vectors
+  the prior lacks; `changedet.vector_evidence`) that are at least `vec_share` of what it saw there;
 * votes are conditionally independent given C with hit rate h = P(v = 1 | C) and false-alarm
   rate f = P(v = 1 | not C), so the log-odds of C are
       L = logit(prior_change) + sum_k w_k * (v_k log(h / f) + (1 - v_k) log((1 - h) / (1 - f)));
@@ -67,6 +70,12 @@ class DecisionConfig:
     #                            ends or turns inside a tile sees ~20-40% of it, a full pass 100%
     err_cell_level: float = 0.5  # a cell is "found erroneous" when its mean erroneous probability over the
     #                              traversals that saw it is >= 0.5 (most of them saw the prior wrong there)
+    # --- vector votes (changedet.vector_evidence): a traversal also votes "changed" when its local map and the
+    #     prior disagree over >= vec_min_m metres (prior unseen + vectors the prior lacks) and that is >= vec_share
+    #     of (prior length seen + new length); None = off (the oracle's vectors are the truth plus noise: its
+    #     cells alone reach the targets, DecisionConfig's defaults are left as they were measured)
+    vec_min_m: float | None = None
+    vec_share: float = 0.0
     # --- decisions ---
     min_traversals: int = 3  # independent traversals voting "changed" before a tile can be changed (issue 6)
     changed_posterior: float = 0.9  # P(C | votes) for `changed`
@@ -84,6 +93,10 @@ class DecisionConfig:
             raise ValueError(f"DecisionConfig.half_life_days must be > 0, got {self.half_life_days}")
         if self.min_traversals < 1:
             raise ValueError(f"DecisionConfig.min_traversals must be >= 1, got {self.min_traversals}")
+        if self.vec_min_m is not None and not self.vec_min_m > 0:
+            raise ValueError(f"DecisionConfig.vec_min_m must be > 0 or None (off), got {self.vec_min_m}")
+        if not 0.0 <= self.vec_share <= 1.0:
+            raise ValueError(f"DecisionConfig.vec_share must be in [0, 1], got {self.vec_share}")
 
     @classmethod
     def for_source(cls, name: str) -> DecisionConfig:
@@ -146,24 +159,45 @@ class TileDecision:
 
 
 def traversal_votes(cells_observed: np.ndarray, err_mass: np.ndarray, rel_mass: np.ndarray,
-                    config: DecisionConfig = DecisionConfig(), coverage: np.ndarray | None = None
+                    config: DecisionConfig = DecisionConfig(), coverage: np.ndarray | None = None,
+                    vectors: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
                     ) -> tuple[np.ndarray, np.ndarray]:
     """Per (tile, traversal) row: (votes (N,) bool "changed", valid (N,) bool "cast a vote at all").
 
     coverage: (N,) cells observed relative to the tile's best-covering traversal (`tile_coverage`);
     None = every traversal saw the whole tile.
+    vectors: (prior_m, missing_m, new_m), each (N,) metres (`changedet.vector_evidence`); used when
+    `config.vec_min_m` is set: a row also votes when missing + new >= vec_min_m and >= vec_share of
+    prior + new, and a tile whose prior is empty but where vectors were seen can vote at all.
     """
     cfg = config
     cells_observed = np.asarray(cells_observed, dtype=np.float64)
     err = np.asarray(err_mass, dtype=np.float64)
     rel = np.asarray(rel_mass, dtype=np.float64)
     occ = err + rel
-    valid = (cells_observed >= cfg.min_cells_observed) & (occ >= cfg.min_occupied_mass)
+    seen_enough = cells_observed >= cfg.min_cells_observed
+    valid = seen_enough & (occ >= cfg.min_occupied_mass)
     share = np.divide(err, occ, out=np.zeros_like(err), where=occ > 0)
     votes = valid & (share >= cfg.vote_share) & (err >= cfg.min_err_mass)
+    if cfg.vec_min_m is not None and vectors is not None:
+        vec_votes = vector_votes(*vectors, config=cfg) & seen_enough
+        valid |= vec_votes
+        votes |= vec_votes
     if coverage is not None:
         valid &= votes | (np.asarray(coverage, dtype=np.float64) >= cfg.min_coverage)
     return votes, valid
+
+
+def vector_votes(prior_m: np.ndarray, missing_m: np.ndarray, new_m: np.ndarray,
+                 config: DecisionConfig = DecisionConfig()) -> np.ndarray:
+    """(N,) bool: the row's vectors disagree with the prior over >= vec_min_m metres and >= vec_share of what it
+    saw (prior_m + new_m); all False when `config.vec_min_m` is None. Inputs (N,) metres."""
+    prior_m, missing_m, new_m = (np.asarray(a, dtype=np.float64) for a in (prior_m, missing_m, new_m))
+    if config.vec_min_m is None:
+        return np.zeros(len(prior_m), dtype=bool)
+    dis, seen = missing_m + new_m, prior_m + new_m
+    share = np.divide(dis, seen, out=np.zeros_like(dis), where=seen > 0)
+    return (dis >= config.vec_min_m) & (share >= config.vec_share)
 
 
 def tile_coverage(tile_id: np.ndarray, cells_observed: np.ndarray) -> np.ndarray:
@@ -238,7 +272,8 @@ def decide_tiles(store, region: str, config: DecisionConfig = DecisionConfig(), 
     age_days = (ref - seen).astype("timedelta64[us]").astype(np.float64) / 1e6 / SECONDS_PER_DAY
     cells = np.asarray(tab["cells_observed"])
     votes, valid = traversal_votes(cells, np.asarray(tab["err_mass"]), np.asarray(tab["rel_mass"]), config,
-                                   coverage=tile_coverage(tid, cells))
+                                   coverage=tile_coverage(tid, cells),
+                                   vectors=tuple(np.asarray(tab[f"vec_{k}_m"]) for k in ("prior", "missing", "new")))
     err = store.con.execute(sql_files.query("evidence_err_cell_traversals"),
                             {"region": region, "min_err": config.err_cell_level}).fetchnumpy()
     valid = cap_no_votes(tid, votes, valid, cells, np.asarray(err["tile_id"]), np.asarray(err["traversals"]))
@@ -272,7 +307,7 @@ def reset_tiles(store, region: str, tile_ids: Iterable[int], drop_observations: 
         return 0
     store.get_region(region)
     rel = pa.table({"tile_id": ids})
-    queries = ["evidence_reset_cells.sql", "evidence_reset_tile_traversals.sql"]
+    queries = ["evidence_reset_cells.sql", "evidence_reset_tile_traversals.sql", "evidence_reset_element_traversals.sql"]
     if drop_observations:
         queries.append("evidence_reset_observations.sql")
     queries.append("evidence_mark_patched.sql")

@@ -70,6 +70,12 @@ class EvidenceConfig:
     polygon_complete_share: float = 0.8  # outlines with >= this share of the largest's area are averaged
     min_frames: int = 2  # a track seen in fewer key frames is dropped (spurious single-frame vectors)
     simplify_tol_m: float = 0.02  # drop collinear points of output lines (2 cm, far below map accuracy)
+    # --- vector evidence (changedet.vector_evidence) ---
+    vec_spacing_m: float = 0.5  # points along prior and observed lines: one per evidence cell
+    vec_match_tol_m: float = 1.0  # a point with a same-class line of the other side this near is matched
+    #                               (= merge_tol_m; the evaluator's middle threshold)
+    vec_min_samples: int = 56  # cells seen in >= 56 BEV samples (~20 frames) count: a line at a window's far
+    #                            edge, seen in a few frames, is often not detected yet, which is no evidence
 
 
 @dataclass
@@ -81,6 +87,20 @@ class Observation:
     score: float  # mean detection score of the merged frame vectors
     tile_id: int  # tile of the geometry's representative point
     n_frames: int  # key frames whose vectors were merged into it
+
+
+@dataclass
+class ElementEvidence:
+    """Per (tile, prior element) vector evidence of one traversal (`changedet.vector_evidence`), metres."""
+
+    tile_id: np.ndarray  # (E,) int64
+    element_id: np.ndarray  # (E,) object str: the prior element's id
+    seen_m: np.ndarray  # (E,) float64 length of the element in cells the traversal saw well
+    missing_m: np.ndarray  # (E,) float64 ... of it with no vector of the traversal near
+
+    @classmethod
+    def empty(cls) -> ElementEvidence:
+        return cls(np.zeros(0, np.int64), np.zeros(0, dtype=object), np.zeros(0), np.zeros(0))
 
 
 @dataclass
@@ -103,6 +123,16 @@ class TraversalEvidence:
     tile_err_mass: np.ndarray  # (T,) float64, over occupied cells
     tile_rel_mass: np.ndarray  # (T,) float64, over occupied cells
     observations: list[Observation] = field(default_factory=list)
+    # per-tile vector evidence (changedet.vector_evidence), metres; None = not computed (counts as 0)
+    tile_vec_prior_m: np.ndarray | None = None  # (T,) prior length in well-seen cells
+    tile_vec_missing_m: np.ndarray | None = None  # (T,) ... of it with no traversal vector near
+    tile_vec_new_m: np.ndarray | None = None  # (T,) traversal vector length with no prior element near
+    elements: ElementEvidence | None = None  # per (tile, prior element) seen / missing metres; None = not computed
+
+    def vec(self, name: str) -> np.ndarray:
+        """(T,) float64 vector-evidence column `name` (prior / missing / new), zeros when not computed."""
+        a = getattr(self, f"tile_vec_{name}_m")
+        return np.zeros(len(self.tile_ids)) if a is None else np.asarray(a, dtype=np.float64)
 
     @property
     def cells(self) -> int:

@@ -43,6 +43,8 @@ from changedet.evidence import EvidenceConfig, TraversalEvidence, traversal_evid
 from changedet.frame_outputs import FrameOutputs, FrameVector
 from changedet.logs import DriveLog, LogError, read_ground_truth, read_log
 from changedet.paths import ROOT
+from changedet.vector_evidence import vector_disagreement
+from mapstore import tiles
 from mapstore.elements import MapElement
 from mapstore.window import WindowIndex
 from models.bev import DEFAULT_GRID, NUM_POINTS, nearest_first, rasterize, resample_polyline
@@ -345,7 +347,16 @@ def process_log(prior: PriorSnapshot | WindowIndex | Any, log_dir: str | Path, s
         log = read_log(log_dir, snap.bounds(config.region_margin_m))
         index, context = snap.index, snap.context
     frames = source.frames(log, index, context)
-    return traversal_evidence(frames, evidence_config)
+    ev = traversal_evidence(frames, evidence_config)
+    return vector_disagreement(ev, prior_near(index, ev), ev.observations, evidence_config)
+
+
+def prior_near(index: WindowIndex, ev: TraversalEvidence) -> list:
+    """The prior elements whose bbox meets the tiles the traversal observed (region frame)."""
+    if len(ev.tile_ids) == 0:
+        return []
+    x0, y0, x1, y1 = tiles.tile_bounds(ev.tile_ids)  # (T,) each
+    return index.elements_in_box(float(x0.min()), float(y0.min()), float(x1.max()), float(y1.max()))
 
 
 __all__ = ["DEFAULT_CHECKPOINT", "FRAME_SOURCES", "FrameSource", "FrameSourceError", "InferConfig",

@@ -9,7 +9,8 @@ as Arrow tables (zero-copy from numpy) and merged with set-based SQL from `sql/q
   again in SQL, then MERGE (an upsert, like INSERT ... ON CONFLICT) adding traversals (+1 per
   log) and the per-traversal means to the sums;
 * `tile_traversals`: one row per (tile, log);
-* `observations`: the traversal's local-map vectors as WKB plus bounding box.
+* `observations`: the traversal's local-map vectors as WKB plus bounding box;
+* `element_traversals`: per (tile, prior element, log) the vector evidence (`changedet.vector_evidence`).
 
 `ingest_traversals` writes several logs in ONE transaction (the flow, as single writer, merges
 what its workers return); `ingest_traversal` is the one-log case.
@@ -116,6 +117,9 @@ def _tiles_table(batch: list[tuple[str, TraversalEvidence, IngestMeta]]) -> pa.T
         "err_mass": np.concatenate([e.tile_err_mass for e in ev]).astype(np.float64),
         "rel_mass": np.concatenate([e.tile_rel_mass for e in ev]).astype(np.float64),
         "observed_at": pa.array(seen, type=pa.timestamp("us")),
+        "vec_prior_m": np.concatenate([e.vec("prior") for e in ev]),
+        "vec_missing_m": np.concatenate([e.vec("missing") for e in ev]),
+        "vec_new_m": np.concatenate([e.vec("new") for e in ev]),
     })
 
 
@@ -165,6 +169,22 @@ def _insert_observations(store, region, batch) -> None:
                   region)
 
 
+def _elements_table(batch: list[tuple[str, TraversalEvidence, IngestMeta]]) -> pa.Table:
+    els = [(lid, e.elements) for lid, e, _ in batch if e.elements is not None and len(e.elements.tile_id)]
+    return pa.table({
+        "tile_id": pa.array(np.concatenate([x.tile_id for _, x in els]).astype(np.int64), type=pa.int64()),
+        "element_id": pa.array([str(i) for _, x in els for i in x.element_id], type=pa.string()),
+        "log_id": pa.array([lid for lid, x in els for _ in range(len(x.tile_id))], type=pa.string()),
+        "seen_m": np.concatenate([x.seen_m for _, x in els]).astype(np.float64),
+        "missing_m": np.concatenate([x.missing_m for _, x in els]).astype(np.float64),
+    })
+
+
+def _insert_elements(store, region, batch) -> None:
+    if any(e.elements is not None and len(e.elements.tile_id) for _, e, _ in batch):
+        _run_with(store, "delta_elements", _elements_table(batch), "evidence_insert_element_traversals.sql", region)
+
+
 def _register_logs(store, region, batch) -> None:
     logs = pa.table({"log_id": pa.array([lid for lid, _, _ in batch], type=pa.string()),
                      "frames": pa.array([int(e.frames) for _, e, _ in batch], type=pa.int32()),
@@ -202,6 +222,7 @@ def ingest_traversals(store, region: str, items: Sequence[tuple[str, TraversalEv
             _insert_cells(store, region, batch)
             _insert_tiles(store, region, batch)
             _insert_observations(store, region, batch)
+            _insert_elements(store, region, batch)
         for lid, e, _ in batch:
             results[lid] = IngestResult(lid, "ingested", cells=e.cells, tiles=len(e.tile_ids),
                                         observations=len(e.observations))

@@ -19,7 +19,11 @@
          prior end point of the same class within `snap_tol_m` (stitching at the group's edge);
        * retire - a prior element with no match whose cells in the group were observed by
          >= `retire_min_traversals` traversals (on >= `retire_min_observed_share` of its cells)
-         with an erroneous share >= `retire_min_err_share` of the occupied mass; an element
+         with an erroneous share >= `retire_min_err_share` of the occupied mass, or that
+         >= `retire_min_traversals` drives looked at (>= `retire_vec_seen_share` of it in cells they saw
+         well) and did not see (>= `retire_vec_missing_share` of that without a vector of theirs near;
+         `element_traversals`, changedet.vector_evidence), with no more than `retire_vec_max_seen_by`
+         of the drives that looked seeing it; an element
          mostly outside the group (< `retire_inside_share` of it inside) is trimmed instead
          (a replace keeping its longest part outside the group);
   5. writes one `candidate` patch per group with ops, provenance (base version, logs, support,
@@ -66,6 +70,9 @@ class PatchConfig:
     retire_min_observed_share: float = 0.5  # ... on at least half of the element's cells
     retire_min_err_share: float = 0.6  # erroneous / (erroneous + reliable) mass on those cells
     retire_inside_share: float = 0.8  # an element mostly outside the group is trimmed, not retired
+    retire_vec_seen_share: float = 0.5  # a drive "looked at" an element when it saw half of it (inside the group) well
+    retire_vec_missing_share: float = 0.8  # ... and "did not see it" when >= 80 % of that had no vector of its near
+    retire_vec_max_seen_by: float = 0.25  # at most a quarter of the drives that looked may have seen it
     exclusive_margin_m: float = 0.75  # an element's cells this near another prior element are not its own
     #                                   evidence: a 0.5 m cell's centre is <= 0.35 m from a line in it, plus
     #                                   one 0.3 m BEV pixel of line width
@@ -204,6 +211,24 @@ def element_evidence(store: MapStore, region: str, geom: BaseGeometry, cfg: Patc
         out["observed_share"] = float(seen.sum() / len(tid))
     out["traversals"] = int(np.median(trav))
     return out
+
+
+def element_unseen(store: MapStore, region: str, element_id: str, tile_ids: list[int], length_m: float,
+                   cfg: PatchConfig) -> dict[str, Any]:
+    """What the drives' vectors say about a prior element inside the group's tiles: `looked` (drives that saw
+    >= retire_vec_seen_share of its `length_m` well), `unseen` (of those, the ones that found no vector for
+    >= retire_vec_missing_share of what they saw), and `unseen_share` = unseen / looked."""
+    marks = ", ".join("?" * len(tile_ids))
+    rows = store.con.execute(
+        f"SELECT log_id, sum(seen_m), sum(missing_m) FROM element_traversals WHERE region = ? AND element_id = ? "
+        f"AND tile_id IN ({marks}) GROUP BY log_id", [region, element_id, *tile_ids]).fetchall()
+    looked = [(s, m) for _, s, m in rows if s >= cfg.retire_vec_seen_share * length_m and s > 0]
+    unseen = sum(1 for s, m in looked if m >= cfg.retire_vec_missing_share * s)
+    return {"looked": len(looked), "unseen": unseen, "unseen_share": unseen / len(looked) if looked else 0.0}
+
+
+def _retire_by_vectors(vec: dict[str, Any], cfg: PatchConfig) -> bool:
+    return vec["unseen"] >= cfg.retire_min_traversals and vec["unseen_share"] >= 1.0 - cfg.retire_vec_max_seen_by
 
 
 def _tile_evidence(store: MapStore, region: str, tile_ids: list[int]) -> dict[str, dict[str, Any]]:
@@ -437,11 +462,15 @@ def diff_group(store: MapStore, region: str, tile_ids: list[int], cfg: PatchConf
         inside = p.geom.intersection(area)
         others = shapely.union_all([q.geom for q in prior if q is not p])
         ev = element_evidence(store, region, inside, cfg, others)
-        if not (ev["observed_share"] >= cfg.retire_min_observed_share and ev["err_share"] >= cfg.retire_min_err_share):
-            continue
         outline = (lambda g: g.boundary.length if isinstance(g, Polygon) else g.length)
+        vec = element_unseen(store, region, p.id, tile_ids, outline(inside), cfg)
+        by_cells = ev["observed_share"] >= cfg.retire_min_observed_share and ev["err_share"] >= cfg.retire_min_err_share
+        if not (by_cells or _retire_by_vectors(vec, cfg)):
+            continue
         share = outline(inside) / max(outline(p.geom), 1e-9) if not inside.is_empty else 0.0
-        ev |= {"inside_share": float(share), "confidence": float(ev["err_share"] * ev["observed_share"])}
+        conf = ev["err_share"] * ev["observed_share"] if by_cells else vec["unseen_share"]
+        ev |= {"inside_share": float(share), "confidence": float(conf), "vectors": vec,
+               "found_by": "cells" if by_cells else "vectors"}
         rest = None
         if share < cfg.retire_inside_share and isinstance(p.geom, LineString):
             parts = [g for g in shapely.get_parts(p.geom.difference(area)) if isinstance(g, LineString)]

@@ -110,6 +110,11 @@ class WindowIndex:
     def __len__(self) -> int:
         return len(self.elements)
 
+    def elements_in_box(self, xmin: float, ymin: float, xmax: float, ymax: float) -> list[MapElement]:
+        """The elements whose bbox meets the axis-aligned box (region frame), in index order."""
+        idx = np.sort(self._tree.query(shapely.box(xmin, ymin, xmax, ymax)))
+        return [self.elements[i] for i in idx]
+
     def _candidates(self, x: float, y: float, yaw: float) -> np.ndarray:
         """Indices of elements whose bbox meets the axis-aligned envelope of the rotated window."""
         c, s = abs(np.cos(yaw)), abs(np.sin(yaw))

@@ -75,7 +75,7 @@ def add_traversal(store: MapStore, log_id: str, world: list[tuple[int, object]],
         tid, _ = tiles.cell_of(rp.x, rp.y)
         rows.append((REGION, f"{log_id}-o{k}", log_id, cls, shapely.to_wkb(og), *og.bounds, 0.9, int(tid)))
     store.con.executemany("INSERT INTO observations VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)", rows)
-    store.con.execute("INSERT INTO tile_traversals VALUES (?, ?, ?, 4000, 600, ?, ?, ?)",
+    store.con.execute("INSERT INTO tile_traversals (region, tile_id, log_id, cells_observed, prior_occupied, err_mass, rel_mass, observed_at) VALUES (?, ?, ?, 4000, 600, ?, ?, ?)",
                       [REGION, TILE, log_id, 40.0, 400.0, when]).fetchall()
 
 

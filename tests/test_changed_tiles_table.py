@@ -72,7 +72,7 @@ def assert_in_sync(store) -> list[tuple]:
 def add_votes(store, tile: int, logs: list[str], err: float, when) -> None:
     """Per-(tile, log) summaries: err 40 of 440 occupied votes "changed" (DecisionConfig), err 0.5 does not."""
     for k, log in enumerate(logs):
-        store.con.execute("INSERT INTO tile_traversals VALUES (?, ?, ?, 4000, 600, ?, 400.0, ?)",
+        store.con.execute("INSERT INTO tile_traversals (region, tile_id, log_id, cells_observed, prior_occupied, err_mass, rel_mass, observed_at) VALUES (?, ?, ?, 4000, 600, ?, 400.0, ?)",
                           [S.REGION, tile, log, err, when + timedelta(minutes=k)]).fetchall()
 
 
