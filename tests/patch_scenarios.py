@@ -140,3 +140,10 @@ def divider_moved(store: MapStore, n_logs: int = 3) -> None:
                       when=NOW - timedelta(hours=i))
     write_cells(store, D1.intersection(shapely.box(0, 0, 50, 50)), n_logs, rel=0.4, err=0.5)
     set_tile(store, support=n_logs)
+
+
+def write_element_views(store: MapStore, element_id: str, logs: dict[str, float], seen_m: float,
+                        tile: int = TILE) -> None:
+    """Vector evidence of a prior element: each log saw `seen_m` of it well and found no vector for logs[log] metres."""
+    store.con.executemany("INSERT INTO element_traversals VALUES (?, ?, ?, ?, ?, ?)",
+                          [(REGION, tile, element_id, lid, seen_m, miss) for lid, miss in logs.items()])

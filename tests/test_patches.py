@@ -122,6 +122,25 @@ def test_no_retire_without_evidence_on_the_elements_cells(store):
         == ["retire"]
 
 
+def test_crosswalk_that_drives_looked_at_and_did_not_see_is_retired_by_vectors(store):
+    """PACE is unsure about the crossing's cells (erroneous share 0.5 < 0.6), but three drives saw its place well
+    and none had a vector there: retired, found by the vectors. Two such drives against two that saw it: kept."""
+    for i in range(4):
+        S.add_traversal(store, f"log{i}", S.road_world(with_crosswalk=False), seed=i)
+    S.write_cells(store, S.C1, 4, rel=0.3, err=0.3)
+    S.set_tile(store)
+    perimeter = S.C1.exterior.length
+    S.write_element_views(store, "c1", {"log0": perimeter, "log1": 0.0, "log2": perimeter, "log3": 0.0}, perimeter)
+    assert diff_group(store, S.REGION, [S.TILE])[0] == []  # 2 unseen of 4 looking
+    store.con.execute("DELETE FROM element_traversals").fetchall()
+    S.write_element_views(store, "c1", {f"log{i}": 0.9 * perimeter for i in range(3)}, perimeter)
+    S.write_element_views(store, "c1", {"log3": 0.0}, 0.3 * perimeter)  # glimpsed it: did not look, no say
+    (op,), _ = diff_group(store, S.REGION, [S.TILE])
+    assert (op.kind, op.element_id) == ("retire", "c1")
+    assert op.evidence["found_by"] == "vectors" and op.evidence["vectors"] == {"looked": 3, "unseen": 3,
+                                                                                "unseen_share": 1.0}
+
+
 def test_newer_patch_supersedes_a_pending_one_of_the_same_tiles(store):
     S.crosswalk_deleted(store)
     (old,) = build_patches(store, S.REGION)
