@@ -41,6 +41,7 @@ from changedet.decide import MODEL_DECISION, DecisionConfig, default_decision
 from changedet.infer import ModelFrameSource, PriorSnapshot, make_source
 from changedet.night import NightConfig, discover_logs, merge_results, run_log, tile_states, update_region
 from changedet.patch_lifecycle import list_patches
+from changedet.patches import patch_config_for_source
 from changedet.pg_source import PG_SPEC, PGFrameSource, parse_pg_spec
 from changedet.synth.drives import DriveConfig
 from changedet.synth.mix import ChangeMix
@@ -220,7 +221,9 @@ def run_change_benchmark(map_source: str | Sequence[str], n_changes: int, traver
     if isinstance(source, ModelFrameSource):
         source.check()  # a missing checkpoint fails before anything is simulated
     decision = cfg.decision if cfg.decision is not None else default_decision(source.name)
-    cfg = replace(cfg, night=replace(cfg.night, decision=decision))
+    cfg = replace(cfg, night=replace(cfg.night, decision=decision,
+                                     patch=replace(cfg.night.patch, retire_by_vectors=patch_config_for_source(source.name)
+                                                   .retire_by_vectors)))
     if workdir is not None:
         Path(workdir).mkdir(parents=True, exist_ok=True)
         res = _run(sources, n_changes, traversals, seed, frames, source, cfg, Path(workdir))
@@ -231,7 +234,8 @@ def run_change_benchmark(map_source: str | Sequence[str], n_changes: int, traver
     res["vectors"] = vectors_name
     res["decision"] = {"preset": _preset_name(decision),
                        "vote_share": decision.vote_share, "min_err_mass": decision.min_err_mass,
-                       "err_cell_level": decision.err_cell_level}
+                       "err_cell_level": decision.err_cell_level, "vec_min_m": decision.vec_min_m,
+                       "vec_share": decision.vec_share}
     res[f"patch_geometry_error_{vectors_name}"] = {k: g[k] for k in ("median_m", "p90_m", "n", "unmatched")}
     return res
 

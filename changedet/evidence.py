@@ -74,8 +74,13 @@ class EvidenceConfig:
     vec_spacing_m: float = 0.5  # points along prior and observed lines: one per evidence cell
     vec_match_tol_m: float = 1.0  # a point with a same-class line of the other side this near is matched
     #                               (= merge_tol_m; the evaluator's middle threshold)
-    vec_min_samples: int = 56  # cells seen in >= 56 BEV samples (~20 frames) count: a line at a window's far
-    #                            edge, seen in a few frames, is often not detected yet, which is no evidence
+    vec_seen_share: float = 0.25  # a cell is "seen well" with >= a quarter of the BEV samples of the traversal's
+    #                               typical cell (its 90th percentile: a cell the whole window swept past, on a
+    #                               2 x 2-sample footprint; 0.3 m samples fall 1, 2 or 4 to a 0.5 m cell, so a cell
+    #                               seen as long gets 1/4 to 1x that); a line at a window's far edge, seen in a few
+    #                               frames, is often not detected yet: no evidence. Relative, because the samples
+    #                               per cell scale with the frame rate of the log
+    vec_seen_quantile: float = 0.9
 
 
 @dataclass

@@ -40,7 +40,7 @@ from changedet.infer import InferConfig, PriorSnapshot, process_log
 from changedet.ingest import IngestMeta, ingest_traversal
 from changedet.logs import META_FILE, LogError, read_log
 from changedet.patch_lifecycle import apply_patch, list_patches, patch_summary
-from changedet.patches import PatchConfig, build_patches
+from changedet.patches import PatchConfig, build_patches, patch_config_for_source
 from changedet.vet import VetConfig, vet_candidates
 from mapstore.geojson_io import export_geojson
 from mapstore.versioning import PatchConflict
@@ -62,8 +62,9 @@ class NightConfig:
     @classmethod
     def for_source(cls, name: str, auto_apply: bool = False) -> NightConfig:
         """The defaults with the default decisions for the frame source `name` (`changedet.decide.default_decision`:
-        network frames carry far more erroneous-probability noise on unchanged tiles than the oracle)."""
-        return cls(auto_apply=auto_apply, decision=default_decision(name))
+        network frames carry far more erroneous-probability noise on unchanged tiles than the oracle) and its patch
+        defaults (`changedet.patches.patch_config_for_source`)."""
+        return cls(auto_apply=auto_apply, decision=default_decision(name), patch=patch_config_for_source(name))
 
 
 @dataclass(frozen=True)

@@ -73,6 +73,7 @@ class PatchConfig:
     retire_vec_seen_share: float = 0.5  # a drive "looked at" an element when it saw half of it (inside the group) well
     retire_vec_missing_share: float = 0.8  # ... and "did not see it" when >= 80 % of that had no vector of its near
     retire_vec_max_seen_by: float = 0.25  # at most a quarter of the drives that looked may have seen it
+    retire_by_vectors: bool = True  # off for sources whose vectors do not decide (`for_source`: PGMapNet's)
     exclusive_margin_m: float = 0.75  # an element's cells this near another prior element are not its own
     #                                   evidence: a 0.5 m cell's centre is <= 0.35 m from a line in it, plus
     #                                   one 0.3 m BEV pixel of line width
@@ -82,6 +83,12 @@ class PatchConfig:
     #                               (two fusion points) stay with their neighbour
     support_scale: float = 2.0  # op confidence grows as 1 - exp(-support / 2): 3 logs -> 0.78, 5 -> 0.92
     point_spacing_m: float = 0.5  # point spacing for displacement measures (one evidence cell)
+
+
+def patch_config_for_source(name: str) -> PatchConfig:
+    """The patch defaults for a frame source's `.name`: retiring by vectors off for "pgmapnet", whose vectors
+    build patches but do not decide (issue 8: decisions come from PriorMaskMap's PACE)."""
+    return PatchConfig(retire_by_vectors=name != "pgmapnet")
 
 
 @dataclass
@@ -465,7 +472,7 @@ def diff_group(store: MapStore, region: str, tile_ids: list[int], cfg: PatchConf
         outline = (lambda g: g.boundary.length if isinstance(g, Polygon) else g.length)
         vec = element_unseen(store, region, p.id, tile_ids, outline(inside), cfg)
         by_cells = ev["observed_share"] >= cfg.retire_min_observed_share and ev["err_share"] >= cfg.retire_min_err_share
-        if not (by_cells or _retire_by_vectors(vec, cfg)):
+        if not (by_cells or (cfg.retire_by_vectors and _retire_by_vectors(vec, cfg))):
             continue
         share = outline(inside) / max(outline(p.geom), 1e-9) if not inside.is_empty else 0.0
         conf = ev["err_share"] * ev["observed_share"] if by_cells else vec["unseen_share"]

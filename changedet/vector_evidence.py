@@ -7,7 +7,8 @@ finds a line or crossing the prior lacks (an inserted crosswalk), a moved line i
 prior is not. Per (tile, traversal):
 
 * `vec_prior_m`   - length of the prior elements (lines; crossing outlines) inside cells the traversal
-                    saw well (>= `vec_min_samples` BEV samples, ~20 frames: not the windows' far edges);
+                    saw well (>= `vec_seen_share` of the BEV samples of its typical cell, and >=
+                    `occupied_min_samples`: not only at the windows' far edges);
 * `vec_missing_m` - the part of that length with no traversal vector of the same class within
                     `vec_match_tol_m` (the drive looked and did not see it);
 * `vec_new_m`     - length of the traversal's vectors in well-seen cells with no prior element of the
@@ -75,7 +76,15 @@ def sample_points(geoms: Sequence[BaseGeometry], spacing: float) -> tuple[np.nda
     return pts, np.repeat(length / n, n), owner_of_part[k].astype(np.int64)
 
 
-def _well_seen(ev: TraversalEvidence, pts: np.ndarray, min_samples: int) -> tuple[np.ndarray, np.ndarray]:
+def min_seen_samples(ev: TraversalEvidence, config: EvidenceConfig = EvidenceConfig()) -> float:
+    """BEV samples a cell of this traversal needs to count as seen well (module docstring)."""
+    if len(ev.samples) == 0:
+        return np.inf
+    typical = float(np.quantile(ev.samples, config.vec_seen_quantile))
+    return max(config.vec_seen_share * typical, float(config.occupied_min_samples))
+
+
+def _well_seen(ev: TraversalEvidence, pts: np.ndarray, min_samples: float) -> tuple[np.ndarray, np.ndarray]:
     """(P,) tile id of each point, (P,) bool: its global cell was seen in >= min_samples BEV samples."""
     tid, cell = tiles.cell_of(pts[:, 0], pts[:, 1])
     keys = ev.tile_id * tiles.CELLS_IN_TILE + ev.cell  # sorted: rows are sorted by (tile_id, cell)
@@ -120,8 +129,9 @@ def vector_disagreement(ev: TraversalEvidence, prior: Sequence[MapElement], obse
     o_pts, o_w, o_own = sample_points([o.geom for o in observations], cfg.vec_spacing_m)  # (O, 2) ...
     o_cls = (np.array([o.cls for o in observations], dtype=np.int64)[o_own] if len(o_own)
              else np.zeros(0, np.int64))
-    p_tid, p_seen = _well_seen(ev, p_pts, cfg.vec_min_samples)
-    o_tid, o_seen = _well_seen(ev, o_pts, cfg.vec_min_samples)
+    need = min_seen_samples(ev, cfg)
+    p_tid, p_seen = _well_seen(ev, p_pts, need)
+    o_tid, o_seen = _well_seen(ev, o_pts, need)
     missing, new = p_seen.copy(), o_seen.copy()  # only well-seen points are asked (a KD query each)
     missing[p_seen] = _unmatched(p_pts[p_seen], p_cls[p_seen], o_pts, o_cls, cfg.vec_match_tol_m)  # (P,)
     new[o_seen] = _unmatched(o_pts[o_seen], o_cls[o_seen], p_pts, p_cls, cfg.vec_match_tol_m)  # (O,)

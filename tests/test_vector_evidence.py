@@ -61,7 +61,7 @@ def test_sample_points_of_a_clipped_line_stay_on_its_parts():
 
 def test_unchanged_road_disagrees_nowhere(same_world):
     ev, _ = same_world
-    assert ev.tile_vec_prior_m.sum() > 400  # four lines along the ~110 m seen well (the window edges are not)
+    assert ev.tile_vec_prior_m.sum() > 300  # four lines along the ~85 m the whole window swept (not its ends)
     assert ev.tile_vec_missing_m.sum() < 0.01 * ev.tile_vec_prior_m.sum()
     assert ev.tile_vec_new_m.sum() < 0.01 * ev.tile_vec_prior_m.sum()
     assert not vector_votes(ev.vec("prior"), ev.vec("missing"), ev.vec("new"), VEC).any()
@@ -97,7 +97,7 @@ def test_unseen_prior_is_not_missing(same_world):
     far = MapElement("far", 0, LineString([(100.0, 40.0), (150.0, 40.0)]))  # 40 m to the side: never in view
     ev2 = vector_disagreement(ev, prior + [far], ev.observations)
     assert ev2.tile_vec_missing_m.sum() < 0.01 * ev2.tile_vec_prior_m.sum()
-    strict = vector_disagreement(ev, prior, ev.observations, EvidenceConfig(vec_min_samples=10**6))
+    strict = vector_disagreement(ev, prior, ev.observations, EvidenceConfig(vec_seen_share=10.0))
     assert strict.tile_vec_prior_m.sum() == 0 and strict.tile_vec_missing_m.sum() == 0
 
 
