@@ -125,6 +125,9 @@ NETWORK_SOURCES = ("model", "pgmapnet")  # frame sources whose PACE comes from t
 # checkpoint's preset, 0.12 / 15). Among the pairs without a false tile and with the most true ones, this one
 # has the fewest noise votes (0.7 % of unchanged rows), then the lowest floors (docs/results.md
 # "Decisions calibrated for network frames").
+# Vector votes (`vec_min_m`) were swept too (stage 2 of the same command, beside these floors and alone): alone they
+# find 0 of the 25 changed training tiles at every floor (5-45 m, share 0-0.5), because this checkpoint's vectors
+# follow the prior where the world changed (bench/bench_vector_tolerance.py); they stay off here.
 MODEL_DECISION = DecisionConfig(
     vote_share=0.10,  # erroneous share; 0.10-0.15 give the same decisions at this mass floor (0.04: 1.1 % noise votes)
     min_err_mass=20.0,  # erroneous mass (cell-equivalents, 5 m^2): below it 1-5 unchanged training tiles turn `changed`
