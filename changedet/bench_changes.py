@@ -237,6 +237,8 @@ def run_change_benchmark(map_source: str | Sequence[str], n_changes: int, traver
                        "err_cell_level": decision.err_cell_level, "vec_min_m": decision.vec_min_m,
                        "vec_share": decision.vec_share}
     res[f"patch_geometry_error_{vectors_name}"] = {k: g[k] for k in ("median_m", "p90_m", "n", "unmatched")}
+    res[f"patch_geometry_error_built_{vectors_name}"] = {k: res["patch_geometry_error_built"][k]
+                                                         for k in ("median_m", "p90_m", "n", "unmatched")}
     return res
 
 
@@ -378,6 +380,8 @@ def score(scenario, prior, current, lanes, patches, detected: set[int], traversa
         "map_quality": _compact_quality(quality),
         "change_area_quality": _compact_quality(area_quality),
         "patch_geometry_error": M.patch_geometry_error(applied, scenario.true_elements, cfg.quality),
+        # every built patch as stored, whatever vetting decided: compares the vector sources without the vetting
+        "patch_geometry_error_built": M.patch_geometry_error(patches, scenario.true_elements, cfg.quality),
         "retire_accuracy": M.retire_accuracy(applied, scenario.true_elements, cfg.quality),
     }
 
