@@ -225,10 +225,8 @@ def element_unseen(store: MapStore, region: str, element_id: str, tile_ids: list
     """What the drives' vectors say about a prior element inside the group's tiles: `looked` (drives that saw
     >= retire_vec_seen_share of its `length_m` well), `unseen` (of those, the ones that found no vector for
     >= retire_vec_missing_share of what they saw), and `unseen_share` = unseen / looked."""
-    marks = ", ".join("?" * len(tile_ids))
-    rows = store.con.execute(
-        f"SELECT log_id, sum(seen_m), sum(missing_m) FROM element_traversals WHERE region = ? AND element_id = ? "
-        f"AND tile_id IN ({marks}) GROUP BY log_id", [region, element_id, *tile_ids]).fetchall()
+    rows = store.con.execute(sql_files.query("evidence_element_traversals_by_log"),
+                             {"region": region, "element": element_id, "tiles": [int(t) for t in tile_ids]}).fetchall()
     looked = [(s, m) for _, s, m in rows if s >= cfg.retire_vec_seen_share * length_m and s > 0]
     unseen = sum(1 for s, m in looked if m >= cfg.retire_vec_missing_share * s)
     return {"looked": len(looked), "unseen": unseen, "unseen_share": unseen / len(looked) if looked else 0.0}
