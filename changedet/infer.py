@@ -43,8 +43,7 @@ from changedet.evidence import EvidenceConfig, TraversalEvidence, traversal_evid
 from changedet.frame_outputs import FrameOutputs, FrameVector
 from changedet.logs import DriveLog, LogError, read_ground_truth, read_log
 from changedet.paths import ROOT
-from changedet.vector_evidence import vector_disagreement
-from mapstore import tiles
+from changedet.vector_evidence import traversal_box, vector_disagreement
 from mapstore.elements import MapElement
 from mapstore.window import WindowIndex
 from models.bev import DEFAULT_GRID, NUM_POINTS, nearest_first, rasterize, resample_polyline
@@ -353,10 +352,8 @@ def process_log(prior: PriorSnapshot | WindowIndex | Any, log_dir: str | Path, s
 
 def prior_near(index: WindowIndex, ev: TraversalEvidence) -> list:
     """The prior elements whose bbox meets the tiles the traversal observed (region frame)."""
-    if len(ev.tile_ids) == 0:
-        return []
-    x0, y0, x1, y1 = tiles.tile_bounds(ev.tile_ids)  # (T,) each
-    return index.elements_in_box(float(x0.min()), float(y0.min()), float(x1.max()), float(y1.max()))
+    box = traversal_box(ev)
+    return [] if box is None else index.elements_in_box(*box)
 
 
 __all__ = ["DEFAULT_CHECKPOINT", "FRAME_SOURCES", "FrameSource", "FrameSourceError", "InferConfig",

@@ -169,8 +169,11 @@ def _insert_observations(store, region, batch) -> None:
                   region)
 
 
-def _elements_table(batch: list[tuple[str, TraversalEvidence, IngestMeta]]) -> pa.Table:
+def _elements_table(batch: list[tuple[str, TraversalEvidence, IngestMeta]]) -> pa.Table | None:
+    """The batch's per (tile, prior element) vector evidence; None when no log of it has any."""
     els = [(lid, e.elements) for lid, e, _ in batch if e.elements is not None and len(e.elements.tile_id)]
+    if not els:
+        return None
     return pa.table({
         "tile_id": pa.array(np.concatenate([x.tile_id for _, x in els]).astype(np.int64), type=pa.int64()),
         "element_id": pa.array([str(i) for _, x in els for i in x.element_id], type=pa.string()),
@@ -181,8 +184,9 @@ def _elements_table(batch: list[tuple[str, TraversalEvidence, IngestMeta]]) -> p
 
 
 def _insert_elements(store, region, batch) -> None:
-    if any(e.elements is not None and len(e.elements.tile_id) for _, e, _ in batch):
-        _run_with(store, "delta_elements", _elements_table(batch), "evidence_insert_element_traversals.sql", region)
+    table = _elements_table(batch)
+    if table is not None:
+        _run_with(store, "delta_elements", table, "evidence_insert_element_traversals.sql", region)
 
 
 def _register_logs(store, region, batch) -> None:

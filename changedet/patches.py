@@ -468,14 +468,15 @@ def diff_group(store: MapStore, region: str, tile_ids: list[int], cfg: PatchConf
         others = shapely.union_all([q.geom for q in prior if q is not p])
         ev = element_evidence(store, region, inside, cfg, others)
         outline = (lambda g: g.boundary.length if isinstance(g, Polygon) else g.length)
-        vec = element_unseen(store, region, p.id, tile_ids, outline(inside), cfg)
         by_cells = ev["observed_share"] >= cfg.retire_min_observed_share and ev["err_share"] >= cfg.retire_min_err_share
-        if not (by_cells or (cfg.retire_by_vectors and _retire_by_vectors(vec, cfg))):
+        vec = element_unseen(store, region, p.id, tile_ids, outline(inside), cfg) if cfg.retire_by_vectors else None
+        if not (by_cells or (vec is not None and _retire_by_vectors(vec, cfg))):
             continue
         share = outline(inside) / max(outline(p.geom), 1e-9) if not inside.is_empty else 0.0
         conf = ev["err_share"] * ev["observed_share"] if by_cells else vec["unseen_share"]
-        ev |= {"inside_share": float(share), "confidence": float(conf), "vectors": vec,
-               "found_by": "cells" if by_cells else "vectors"}
+        ev |= {"inside_share": float(share), "confidence": float(conf), "found_by": "cells" if by_cells else "vectors"}
+        if vec is not None:
+            ev["vectors"] = vec
         rest = None
         if share < cfg.retire_inside_share and isinstance(p.geom, LineString):
             parts = [g for g in shapely.get_parts(p.geom.difference(area)) if isinstance(g, LineString)]

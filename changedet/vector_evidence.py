@@ -76,6 +76,15 @@ def sample_points(geoms: Sequence[BaseGeometry], spacing: float) -> tuple[np.nda
     return pts, np.repeat(length / n, n), owner_of_part[k].astype(np.int64)
 
 
+def traversal_box(ev: TraversalEvidence) -> tuple[float, float, float, float] | None:
+    """(xmin, ymin, xmax, ymax) region metres of the tiles the traversal observed; None when it observed none.
+    Only these tiles can hold its evidence, so only prior inside this box matters."""
+    if len(ev.tile_ids) == 0:
+        return None
+    x0, y0, x1, y1 = tiles.tile_bounds(ev.tile_ids)  # (T,) each
+    return float(x0.min()), float(y0.min()), float(x1.max()), float(y1.max())
+
+
 def min_seen_samples(ev: TraversalEvidence, config: EvidenceConfig = EvidenceConfig()) -> float:
     """BEV samples a cell of this traversal needs to count as seen well (module docstring)."""
     if len(ev.samples) == 0:
@@ -84,10 +93,11 @@ def min_seen_samples(ev: TraversalEvidence, config: EvidenceConfig = EvidenceCon
     return max(config.vec_seen_share * typical, float(config.occupied_min_samples))
 
 
-def _well_seen(ev: TraversalEvidence, pts: np.ndarray, min_samples: float) -> tuple[np.ndarray, np.ndarray]:
-    """(P,) tile id of each point, (P,) bool: its global cell was seen in >= min_samples BEV samples."""
+def _well_seen(ev: TraversalEvidence, keys: np.ndarray, pts: np.ndarray, min_samples: float
+               ) -> tuple[np.ndarray, np.ndarray]:
+    """(P,) tile id of each point, (P,) bool: its global cell was seen in >= min_samples BEV samples.
+    keys: (N,) sorted global cell keys of ev's rows (tile_id * CELLS_IN_TILE + cell)."""
     tid, cell = tiles.cell_of(pts[:, 0], pts[:, 1])
-    keys = ev.tile_id * tiles.CELLS_IN_TILE + ev.cell  # sorted: rows are sorted by (tile_id, cell)
     q = tid * tiles.CELLS_IN_TILE + cell
     j = np.clip(np.searchsorted(keys, q), 0, max(len(keys) - 1, 0))
     seen = np.zeros(len(q), dtype=bool)
@@ -122,16 +132,16 @@ def vector_disagreement(ev: TraversalEvidence, prior: Sequence[MapElement], obse
     ev.elements = ElementEvidence.empty()
     if t == 0:
         return ev
-    x0, y0, x1, y1 = tiles.tile_bounds(ev.tile_ids)  # (T,) each: only the observed tiles can hold evidence
-    box = (float(x0.min()), float(y0.min()), float(x1.max()), float(y1.max()))
+    box = traversal_box(ev)
     p_pts, p_w, p_own = sample_points(outlines([e.geom for e in prior], box), cfg.vec_spacing_m)  # (P, 2) (P,) (P,)
     p_cls = np.array([e.cls for e in prior], dtype=np.int64)[p_own] if len(p_own) else np.zeros(0, np.int64)
     o_pts, o_w, o_own = sample_points([o.geom for o in observations], cfg.vec_spacing_m)  # (O, 2) ...
     o_cls = (np.array([o.cls for o in observations], dtype=np.int64)[o_own] if len(o_own)
              else np.zeros(0, np.int64))
     need = min_seen_samples(ev, cfg)
-    p_tid, p_seen = _well_seen(ev, p_pts, need)
-    o_tid, o_seen = _well_seen(ev, o_pts, need)
+    keys = ev.tile_id * tiles.CELLS_IN_TILE + ev.cell  # (N,) sorted: rows are sorted by (tile_id, cell)
+    p_tid, p_seen = _well_seen(ev, keys, p_pts, need)
+    o_tid, o_seen = _well_seen(ev, keys, o_pts, need)
     missing, new = p_seen.copy(), o_seen.copy()  # only well-seen points are asked (a KD query each)
     missing[p_seen] = _unmatched(p_pts[p_seen], p_cls[p_seen], o_pts, o_cls, cfg.vec_match_tol_m)  # (P,)
     new[o_seen] = _unmatched(o_pts[o_seen], o_cls[o_seen], p_pts, p_cls, cfg.vec_match_tol_m)  # (O,)
