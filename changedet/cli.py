@@ -543,10 +543,13 @@ def train_cmd(
     finish_only: bool = typer.Option(False, "--finish", help="Only validate an existing --out and write its JSON."),
     init: Optional[Path] = typer.Option(None, "--init", help="Fine-tune: start from this checkpoint of the same "
                                         "model (fresh optimizer and schedule over --steps)."),
+    no_segments: bool = typer.Option(False, "--no-segments", help="Train on worlds not cut into HD-map pieces "
+                                     "(the first stage of the shipped checkpoints' recipe, docs/results.md)."),
     as_json: bool = typer.Option(False, "--json"),
 ) -> None:
     """Train a model on the geography-split train set (resumes an interrupted run of the same --out)."""
     from changedet.model_zoo import parse_model, with_ablations
+    from changedet.synth.dataset import DatasetConfig
     from changedet.training import RunConfig, finish, run_training
 
     try:
@@ -560,9 +563,10 @@ def train_cmd(
         fail(f"{init}: no such checkpoint to start from (--init)")
     try:
         run = RunConfig(train_frames=train_frames)
+        data_cfg = DatasetConfig(train_segments=None) if no_segments else DatasetConfig()
         meta = finish(out, run) if finish_only else run_training(config, model, out, steps, minutes, run,
-                                                                 do_validate=not no_validate, range_name=range_name,
-                                                                 init=init)
+                                                                 data_cfg=data_cfg, do_validate=not no_validate,
+                                                                 range_name=range_name, init=init)
     except ValueError as e:
         fail(str(e))
     if as_json:
@@ -769,6 +773,55 @@ def simulate_cmd(db: Path = typer.Option(..., "--db", help="DuckDB store with th
                f"({info['frames']} frames) to {out}; ground truth in {info['ground_truth']}")
 
 
+logs_app = typer.Typer(help="Drive logs: bring real sensor logs into the pipeline's log format.", no_args_is_help=True)
+app.add_typer(logs_app, name="logs")
+LOG_IMPORT_FORMATS = ("av2",)
+
+
+@logs_app.command("import")
+def logs_import_cmd(fmt: str = typer.Argument(..., metavar="FORMAT", help="Sensor log format: av2 (Argoverse 2, TbV)."),
+                    log_dir: Path = typer.Argument(..., help="AV2 log folder: city_SE3_egovehicle.feather, "
+                                                            "sensors/lidar/*.feather (map/ and calibration/ if present)."),
+                    db: Path = typer.Option(..., "--db", help="Store whose region the frames are for (read only)."),
+                    region: str = typer.Option(..., "--region", help="Region of the store (its frame and map extent)."),
+                    out: Path = typer.Option(..., "--out", help="Logs folder to write <log id>/ into (changedet run --logs)."),
+                    rate_hz: float = typer.Option(2.0, "--rate-hz", help="Frame rate: sweeps closer in time than "
+                                                  "1/rate to the last kept one are skipped (pipeline: 2 Hz)."),
+                    city: Optional[str] = typer.Option(None, "--city", help="AV2 city of the poses when the log has "
+                                                       "no map archive (PIT, ATX, DTW, MIA, PAO, WDC)."),
+                    wait_s: float = typer.Option(10.0, "--wait", help="Seconds to wait while a flow holds the store."),
+                    as_json: bool = typer.Option(False, "--json", help="Machine-readable output.")) -> None:
+    """Convert a real sensor log (poses + lidar sweeps) into a drive log the nightly flow ingests."""
+    from rich.progress import Progress
+
+    from changedet.av2_logs import AV2LogConfig, AV2LogError, convert_av2_log, region_extent
+    from mapstore.store import MapStore, StoreError
+
+    if fmt not in LOG_IMPORT_FORMATS:
+        fail(f"unknown log format {fmt!r}; expected one of {', '.join(LOG_IMPORT_FORMATS)}")
+    if rate_hz <= 0:
+        fail(f"--rate-hz must be > 0, got {rate_hz}")
+    if not db.is_file():
+        fail(f"no store at {db} (create it with `changedet init --db {db}` and import the region's map)")
+    try:
+        with MapStore.open(db, read_only=True, wait_s=wait_s) as store:
+            reg = store.get_region(region)
+            extent = region_extent(store, region)
+        with Progress(disable=as_json, transient=True) as bar:
+            task = bar.add_task(f"reading sweeps of {log_dir.name}", total=None)
+            res = convert_av2_log(log_dir, reg, extent, out, AV2LogConfig(rate_hz=rate_hz), city,
+                                  progress=lambda k, n: bar.update(task, completed=k, total=n))
+    except (StoreError, AV2LogError, ValueError) as e:
+        fail(str(e))
+    info = res.summary()
+    if as_json:
+        echo_json(info)
+        return
+    typer.echo(f"{info['log_id']}: {info['frames']} frames from {info['sweeps']} lidar sweeps "
+               f"({info['skipped_by_rate']} skipped at {rate_hz:g} Hz), city {info['city']} -> region {region}; "
+               f"ground raster {'yes' if info['ground_raster'] else 'no (fitted plane)'}; wrote {info['path']}")
+
+
 @app.command("run")
 def run_cmd(db: Path = typer.Option(..., "--db", help="DuckDB store (the flow is its single writer)."),
             logs: Path = typer.Option(..., "--logs", help="Folder of drive logs; new ones are processed."),
@@ -815,7 +868,8 @@ def run_cmd(db: Path = typer.Option(..., "--db", help="DuckDB store (the flow is
 def _print_run(report: dict) -> None:
     lg = report["logs"]
     typer.echo(f"logs: {lg['new']} new of {lg['found']} - ingested {lg['ingested']}, skipped {lg['skipped']}, "
-               f"quarantined {lg['quarantined']}, failed {lg['failed']} ({lg['frames']} frames)")
+               f"quarantined {lg['quarantined']}, failed {lg['failed']} ({lg['frames']} frames, "
+               f"{lg['real_frames']} from real sensor data)")
     for o in report["log_outcomes"]:
         if o["status"] in ("quarantined", "failed"):
             typer.echo(f"  {o['status']} {o['log_id']}: {o['reason']}")

@@ -38,7 +38,7 @@ from changedet.decide import DecisionConfig, decide_tiles, default_decision
 from changedet.evidence import EvidenceConfig, TraversalEvidence
 from changedet.infer import InferConfig, PriorSnapshot, process_log
 from changedet.ingest import IngestMeta, ingest_traversal
-from changedet.logs import META_FILE, LogError, read_log
+from changedet.logs import META_FILE, REAL_SENSOR_KINDS, LogError, read_log
 from changedet.patch_lifecycle import apply_patch, list_patches, patch_summary
 from changedet.patches import PatchConfig, build_patches, patch_config_for_source
 from changedet.vet import VetConfig, vet_candidates
@@ -73,6 +73,7 @@ class PendingLog:
     path: str
     region: str
     observed_at: datetime  # the log's start time (UTC), what the decisions' decay counts from
+    sensor_kind: str = ""  # meta.json's sensor_kind (real sensor data or simulated)
 
 
 @dataclass
@@ -97,6 +98,7 @@ class LogResult:
     frames: int = 0
     seconds: float = 0.0
     reason: str = ""
+    sensor_kind: str = ""
 
 
 @dataclass
@@ -110,6 +112,7 @@ class LogOutcome:
     tiles: int = 0
     observations: int = 0
     seconds: float = 0.0
+    sensor_kind: str = ""  # the log's sensor kind: frames of REAL_SENSOR_KINDS count as real sensor data
 
 
 @dataclass
@@ -152,7 +155,7 @@ def discover_logs(store, logs_root: str | Path) -> Discovery:
             continue
         try:
             meta = json.loads((p / META_FILE).read_text())
-            region, start = str(meta["region"]), _start_time(meta)
+            region, start, kind = str(meta["region"]), _start_time(meta), str(meta.get("sensor_kind", ""))
             if meta.get("log_id") != p.name:
                 raise ValueError("log id does not match its folder")
         except (OSError, ValueError, KeyError, TypeError):
@@ -167,7 +170,7 @@ def discover_logs(store, logs_root: str | Path) -> Discovery:
             failed.append((p.name, region, (f"log {p.name}: region {region!r} is not in the store "
                                            f"(import its map first); will be retried")))
             continue
-        pending.append(PendingLog(p.name, str(p), region, start))
+        pending.append(PendingLog(p.name, str(p), region, start, kind))
     return Discovery(pending, quarantine, failed, n_known, len(folders))
 
 
@@ -193,9 +196,11 @@ def run_log(prior: PriorSnapshot, log: PendingLog, source, evidence_config: Evid
     try:
         ev = process_log(prior, log.path, source, evidence_config, infer_config)
     except LogError as e:
-        return LogResult(log.log_id, log.region, "quarantined", reason=str(e), seconds=time.perf_counter() - t0)
+        return LogResult(log.log_id, log.region, "quarantined", reason=str(e), seconds=time.perf_counter() - t0,
+                         sensor_kind=log.sensor_kind)
     return LogResult(log.log_id, log.region, "processed", evidence=ev, observed_at=log.observed_at,
-                     checksum=log_digest(log.path), frames=ev.frames, seconds=time.perf_counter() - t0)
+                     checksum=log_digest(log.path), frames=ev.frames, seconds=time.perf_counter() - t0,
+                     sensor_kind=log.sensor_kind)
 
 
 # ---------------------------------------------------------------- the single writer
@@ -213,10 +218,10 @@ def merge_result(store, r: LogResult) -> LogOutcome:
     or, for a quarantine verdict, its registry row with the reason."""
     if r.status == "quarantined":
         quarantine_log(store, r.log_id, r.region, r.reason)
-        return LogOutcome(r.log_id, r.region, "quarantined", r.reason, seconds=r.seconds)
+        return LogOutcome(r.log_id, r.region, "quarantined", r.reason, seconds=r.seconds, sensor_kind=r.sensor_kind)
     res = ingest_traversal(store, r.region, r.log_id, r.evidence, IngestMeta(r.observed_at, r.checksum))
     return LogOutcome(r.log_id, r.region, res.status, res.reason, r.frames, res.cells, res.tiles,
-                      res.observations, r.seconds)
+                      res.observations, r.seconds, r.sensor_kind)
 
 
 def merge_results(store, results: list[LogResult]) -> list[LogOutcome]:
@@ -368,6 +373,8 @@ def build_report(run: dict[str, Any], discovery: Discovery, outcomes: list[LogOu
         "run": run,
         "logs": {"found": discovery.found, "already_known": discovery.known, "new": len(outcomes), **by,
                  "frames": sum(o.frames for o in outcomes if o.status == "ingested"),
+                 "real_frames": sum(o.frames for o in outcomes
+                                    if o.status == "ingested" and o.sensor_kind in REAL_SENSOR_KINDS),
                  "cells": sum(o.cells for o in outcomes if o.status == "ingested")},
         "log_outcomes": [asdict(o) | {"seconds": round(o.seconds, 3)} for o in outcomes],
         "regions": regions,
@@ -381,10 +388,10 @@ def report_markdown(report: dict[str, Any]) -> str:
     lines = [f"# Nightly change detection: {r.get('started_at', '')}", "",
              (f"Store `{r.get('db')}`, logs `{r.get('logs')}`, frames from **{r.get('frames')}**, runner "
              f"**{r.get('runner')}**, auto-apply **{'on' if r.get('auto_apply') else 'off'}**."), "",
-             "| logs found | already known | new | ingested | skipped | quarantined | failed | frames |",
-             "|---|---|---|---|---|---|---|---|",
+             "| logs found | already known | new | ingested | skipped | quarantined | failed | frames | real sensor frames |",
+             "|---|---|---|---|---|---|---|---|---|",
              (f"| {lg['found']} | {lg['already_known']} | {lg['new']} | {lg['ingested']} | {lg['skipped']} | "
-             f"{lg['quarantined']} | {lg['failed']} | {lg['frames']} |"), ""]
+             f"{lg['quarantined']} | {lg['failed']} | {lg['frames']} | {lg['real_frames']} |"), ""]
     bad = [o for o in report["log_outcomes"] if o["status"] in ("quarantined", "failed")]
     if bad:
         lines += ["## Logs not ingested", ""] + [f"- `{o['log_id']}` **{o['status']}**: {o['reason']}" for o in bad]
