@@ -220,5 +220,15 @@ def convert_av2_log(log_dir: Path | str, region: Region, extent: tuple[float, fl
                         ground is not None, calib)
 
 
-__all__ = ["AV2LogConfig", "AV2LogError", "ConvertedLog", "SENSOR_KIND", "convert_av2_log",
-           "keep_at_rate", "log_city", "poses_at", "region_extent", "to_region"]
+__all__ = [
+    "SENSOR_KIND",
+    "AV2LogConfig",
+    "AV2LogError",
+    "ConvertedLog",
+    "convert_av2_log",
+    "keep_at_rate",
+    "log_city",
+    "poses_at",
+    "region_extent",
+    "to_region",
+]

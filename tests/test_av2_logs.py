@@ -10,9 +10,9 @@ import shutil
 from pathlib import Path
 
 import numpy as np
-import pyarrow.feather as feather
 import pytest
 from cli_run import run_cli
+from pyarrow import feather
 
 from changedet.logs import read_log
 from changedet.synth.av2_lidar import av2_frame, ego_pose_at, pose_xy_yaw, sweep_timestamps

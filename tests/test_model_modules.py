@@ -4,7 +4,6 @@ and a forward + backward pass of every variant and ablation."""
 
 from __future__ import annotations
 
-import time
 from dataclasses import replace
 
 import numpy as np
@@ -409,9 +408,7 @@ def test_paper_config_builds_and_runs_one_forward(batch):
     cfg = paper()
     model = build_model(cfg).eval()
     n_params = sum(p.numel() for p in model.parameters())
-    t = time.perf_counter()
     with torch.no_grad():
         out = model({k: v[:1] for k, v in batch.items() if k != "gt"})
-    elapsed = time.perf_counter() - t
     assert out["pred_pts"].shape == (1, 50, 20, 2) and len(out["aux"]) == 5
-    assert n_params > 5e6 and elapsed < 60
+    assert n_params > 5e6

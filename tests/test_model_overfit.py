@@ -4,9 +4,12 @@ ground-truth vector gets a prediction of the right class within 0.5 m (mean poin
 Line-only scenes (dividers and boundaries): closed crossings converge much more slowly when
 overfitting (docs/model.md, "Known limits"). Eq. 3 mixing is off (mix_alpha = 0) so that training
 and evaluation see the same raster; the mixing itself is tested in test_model_modules.py.
-About 100 training steps, ~50 s on one quiet thread. After so few steps the matched queries have the
-right class but do not yet outscore their unmatched duplicates (that separation takes a few hundred
-steps), so scores are not ranked here.
+300 training steps, ~2.5 min on one quiet thread: far enough past convergence that the result does not
+depend on the CPU's kernels. At 100 steps the worst sample's mean point error was 0.43-1.1 m depending
+on ATEN_CPU_CAPABILITY (default / avx2 / avx512: the float rounding of each kernel sends the trajectory
+elsewhere); at 300 it is under 0.06 m with each, a tenfold margin below the 0.5 m tolerance. The matched
+queries have the right class but need not outscore their unmatched duplicates yet, so scores are not
+ranked here.
 """
 
 from __future__ import annotations
@@ -21,7 +24,7 @@ from models.losses import build_matcher, compute_losses
 from models.priormaskmap import build_model, postprocess
 from models.synthetic import SynthConfig, synthetic_batch
 
-STEPS = 100
+STEPS = 300  # see the docstring: a margin no CPU's float rounding crosses
 LR = 3e-3
 GRAD_CLIP = 35.0  # MapTR's grad_clip max_norm
 METRES = torch.tensor([60.0, 30.0])  # normalised -> metres (x, y extents)

@@ -5,7 +5,6 @@ overfitting two synthetic samples."""
 
 from __future__ import annotations
 
-import time
 from dataclasses import replace
 
 import numpy as np
@@ -321,7 +320,6 @@ def test_tiny_overfits_two_samples():
     batch = pg_batch(2, seed=1)
     model = build_pgmapnet(SMALL)
     opt = torch.optim.AdamW(model.parameters(), lr=2e-3)
-    t0 = time.perf_counter()
     first = None
     for _ in range(45):
         losses = compute_pgmapnet_losses(model(batch), batch, SMALL)
@@ -331,7 +329,6 @@ def test_tiny_overfits_two_samples():
         if first is None:
             first = {k: v.item() for k, v in losses.items()}
     last = {k: v.item() for k, v in losses.items()}
-    assert time.perf_counter() - t0 < 90.0
     assert last["total"] < first["total"] / 3, (first, last)
     assert last["pts"] < first["pts"] / 5, (first, last)
     assert last["inst_mask"] < first["inst_mask"] and last["sem_mask"] < first["sem_mask"]

@@ -35,6 +35,8 @@ from shapely.geometry.base import BaseGeometry
 from shapely.geometry.polygon import orient
 
 from changedet.synth import mix as M
+from changedet.synth.drives import DriveConfig
+from changedet.synth.lane_edits import LaneEdit, add_parallel_lanes, rigid_lanes, warp_lanes
 from changedet.synth.lanegroups import (
     FULL_GROUP_CONFIG,
     GroupConfig,
@@ -50,7 +52,7 @@ from changedet.synth.lanegroups import (
     warp_elements,
 )
 from changedet.synth.world import World
-from mapstore.elements import BOUNDARY, DIVIDER, PED_CROSSING, MapElement
+from mapstore.elements import BOUNDARY, DIVIDER, PED_CROSSING, Lane, MapElement
 
 
 class ChangeNotApplicable(ValueError):
@@ -74,6 +76,8 @@ class ChangeRecord:
     attr_changed: list[str] = field(default_factory=list)
     area: BaseGeometry = field(default_factory=Polygon)  # union of buffered changed geometry
     params: dict = field(default_factory=dict)  # what the operator chose (lane index, factor, angle, ...)
+    # lanes before -> lanes after (changedet.synth.lane_edits); None: the change leaves the lane graph alone
+    lane_edit: LaneEdit | None = field(default=None, repr=False, compare=False)
 
     @property
     def changed_ids(self) -> set[str]:
@@ -288,10 +292,13 @@ def _scale_lane(elements, rng, p: LaneScaleParams, change_type: str):
     w = float(g.gaps()[j])
     delta = (p.factor - 1.0) * w / 2.0  # each side of the lane moves out (in) by this
     dn = [-delta if k <= j else delta for k in range(len(g.slots))]
-    warp = warp_elements(elements, g.axis, _side_knots(g, dn, cfg), site.window, cfg.spacing_m, cfg.eps_m)
+    gmap = _side_knots(g, dn, cfg)
+    warp = warp_elements(elements, g.axis, gmap, site.window, cfg.spacing_m, cfg.eps_m)
     params = {"lane_index": j, "width_before_m": w, "width_after_m": w * p.factor, "factor": p.factor,
               "seed_id": g.seed_id, "offsets": g.offsets.tolist()}
-    return warp.elements, _record(change_type, warp=warp, params=params, cfg=cfg)
+    rec = _record(change_type, warp=warp, params=params, cfg=cfg)
+    rec.lane_edit = warp_lanes(g.axis, gmap, site.window, cfg.spacing_m, cfg.eps_m)  # lane centres move with it
+    return warp.elements, rec
 
 
 def widen_lane(elements: list[MapElement], rng: np.random.Generator, params: LaneScaleParams | None = None):
@@ -354,7 +361,12 @@ def add_lane(elements: list[MapElement], rng: np.random.Generator, params: LaneC
         warp, out = None, list(elements) + new
     params_out = {"side": side, "lane_width_m": w, "outer_cls": outer.cls, "seed_id": g.seed_id,
                   "offsets": g.offsets.tolist(), "slots_before": len(g.slots)}
-    return out, _record(M.LANE_ADDITION, warp=warp, added_elems=new, params=params_out, cfg=cfg)
+    rec = _record(M.LANE_ADDITION, warp=warp, added_elems=new, params=params_out, cfg=cfg)
+    # the new lane: the outer lane's lanes copied one lane width outward over the stretch
+    band = (min(outer.offset, g.slots[e1].offset), max(outer.offset, g.slots[e1].offset))
+    rec.lane_edit = add_parallel_lanes(g.axis, sign * w, site.window, band, cfg.spacing_m, cfg.eps_m,
+                                       new_id("lane", 0).split("~", 1)[1])
+    return out, rec
 
 
 def reduce_lane(elements: list[MapElement], rng: np.random.Generator, params: LaneCountParams | None = None):
@@ -377,9 +389,10 @@ def reduce_lane(elements: list[MapElement], rng: np.random.Generator, params: La
     site = _pick_site(elements, rng, params.site, cfg, ok, M.LANE_REDUCTION)
     g = site.group
     side = next(s for s in _sides(g, params.side, rng) if side_ok(g, s))
-    e0, e1, _ = _outer(g, side)
+    e0, e1, e2 = _outer(g, side)
     outer, nxt = g.slots[e0], g.slots[e1]
     new_id = _id_maker(rng, "red")
+    lane_edit = None  # an outer divider removed (no curb on that side): the lanes stay as they are
     if outer.cls == BOUNDARY:
         cut = cut_elements(elements, set(nxt.element_ids), _slot_strip(site, nxt.offset, cfg), cfg.min_piece_m, new_id)
         # Compress [outer, next-but-one] onto [next, next-but-one]: the curb lands where the divider was.
@@ -389,6 +402,13 @@ def reduce_lane(elements: list[MapElement], rng: np.random.Generator, params: La
         warp = warp_elements(cut.elements, g.axis, faded(knots_n, dn, g_margin(cfg)), site.window,
                              cfg.spacing_m, cfg.eps_m)
         out = warp.elements
+        # the removed lane's lanes merge into the next lane: centre (outer+next)/2 -> (next+next-but-one)/2
+        o0, o1, o2 = outer.offset, nxt.offset, g.slots[e2].offset
+        merge = 0.5 * (o2 - o0)
+        band = (min(o0, o1), max(o0, o1))
+        pad = abs(merge) + 1.0
+        lane_edit = warp_lanes(g.axis, LateralMap((band[0] - pad, band[1] + pad), (merge, merge)), site.window,
+                               cfg.spacing_m, cfg.eps_m, band=band)
     else:
         cut = cut_elements(elements, set(outer.element_ids), _slot_strip(site, outer.offset, cfg), cfg.min_piece_m,
                            new_id)
@@ -397,7 +417,9 @@ def reduce_lane(elements: list[MapElement], rng: np.random.Generator, params: La
         raise ChangeNotApplicable(f"{M.LANE_REDUCTION}: nothing to remove in group {g.seed_id}")
     params_out = {"side": side, "lane_width_m": float(abs(nxt.offset - outer.offset)), "outer_cls": outer.cls,
                   "seed_id": g.seed_id, "offsets": g.offsets.tolist(), "slots_before": len(g.slots)}
-    return out, _record(M.LANE_REDUCTION, warp=warp, cut=cut, params=params_out, cfg=cfg)
+    rec = _record(M.LANE_REDUCTION, warp=warp, cut=cut, params=params_out, cfg=cfg)
+    rec.lane_edit = lane_edit
+    return out, rec
 
 
 def _element_coords(el: MapElement) -> list[np.ndarray]:
@@ -478,7 +500,10 @@ def rotate_patch(elements: list[MapElement], rng: np.random.Generator, params: R
 
     prm = {"angle_rad": angle, "center": center.tolist(), "target_fraction": params.target_fraction,
            "achieved_fraction": achieved, "distance_m": d, "n_points": len(pts)}
-    return _rigid(elements, {e.id for e in sel}, fn, M.ROTATION, prm, cfg)
+    out, rec = _rigid(elements, {e.id for e in sel}, fn, M.ROTATION, prm, cfg)
+    patch = params.patch
+    rec.lane_edit = rigid_lanes(fn, (lambda cl: True) if patch is None else patch.contains)  # lanes like elements
+    return out, rec
 
 
 def translate(elements: list[MapElement], rng: np.random.Generator, params: TranslationParams | None = None):
@@ -487,7 +512,9 @@ def translate(elements: list[MapElement], rng: np.random.Generator, params: Tran
     phi = params.direction_rad if params.direction_rad is not None else float(rng.uniform(0, 2 * math.pi))
     v = params.distance_m * np.array([math.cos(phi), math.sin(phi)])
     prm = {"dx_m": float(v[0]), "dy_m": float(v[1])}
-    return _rigid(elements, {e.id for e in elements}, lambda xy: xy + v, M.TRANSLATION, prm, params.op)
+    out, rec = _rigid(elements, {e.id for e in elements}, lambda xy: xy + v, M.TRANSLATION, prm, params.op)
+    rec.lane_edit = rigid_lanes(lambda xy: xy + v, lambda cl: True)
+    return out, rec
 
 
 def bernstein_bump(t: np.ndarray) -> np.ndarray:
@@ -519,9 +546,12 @@ def warp_group(elements: list[MapElement], rng: np.random.Generator, params: War
         a, b = site.window.support(g.axis)
     amp = params.amplitude_m * (1.0 if rng.random() < 0.5 else -1.0)
     gmap = faded(list(g.offsets), [amp] * len(g.slots), g_margin(cfg))
-    warp = warp_elements(elements, g.axis, gmap, _BumpWindow(a, b, 0.0, False), cfg.spacing_m, cfg.eps_m)
+    bump = _BumpWindow(a, b, 0.0, False)
+    warp = warp_elements(elements, g.axis, gmap, bump, cfg.spacing_m, cfg.eps_m)
     prm = {"amplitude_m": amp, "s_range": [a, b], "seed_id": g.seed_id}
-    return warp.elements, _record(M.LOCAL_WARP, warp=warp, params=prm, cfg=cfg)
+    rec = _record(M.LOCAL_WARP, warp=warp, params=prm, cfg=cfg)
+    rec.lane_edit = warp_lanes(g.axis, gmap, bump, cfg.spacing_m, cfg.eps_m)
+    return warp.elements, rec
 
 
 # ------------------------------------------------------------------ TbV and line operators
@@ -549,7 +579,9 @@ def shift_divider(elements: list[MapElement], rng: np.random.Generator,
     gmap = LateralMap((o[j - 1], o[j], o[j + 1]), (0.0, delta, 0.0))
     warp = warp_elements(elements, g.axis, gmap, site.window, cfg.spacing_m, cfg.eps_m)
     prm = {"slot_index": j, "shift_m": float(delta), "seed_id": g.seed_id, "offsets": o.tolist()}
-    return warp.elements, _record(M.LANE_GEOMETRY_CHANGE, warp=warp, params=prm, cfg=cfg)
+    rec = _record(M.LANE_GEOMETRY_CHANGE, warp=warp, params=prm, cfg=cfg)
+    rec.lane_edit = warp_lanes(g.axis, gmap, site.window, cfg.spacing_m, cfg.eps_m)  # both lanes' centres move
+    return warp.elements, rec
 
 
 def delete_divider(elements: list[MapElement], rng: np.random.Generator, params: LineEditParams | None = None):
@@ -725,6 +757,10 @@ class WorldChangeConfig:
     attempts_per_change: int = 150  # site proposals per change before another type is drawn
     type_draws_per_change: int = 8  # change types tried per change before giving up
     group: GroupConfig = GroupConfig()  # strict grouping: slots must cover 80 % of the stretch
+    min_lane_overlap_m: float = 6.0  # with lanes given, a change must have a lane centreline this long within
+    #                                  lane_reach_m of its affected area, so a planned drive passes over it (a
+    #                                  pose every 4-7 m at urban speeds and 2 Hz; the planner retries the phase)
+    lane_reach_m: float = DriveConfig().cover_tolerance_m  # how near the area a planned drive must pass
 
 
 def propose_site(elements: list[MapElement], tree: shapely.STRtree | None, rng: np.random.Generator, length: float,
@@ -744,6 +780,14 @@ def propose_site(elements: list[MapElement], tree: shapely.STRtree | None, rng: 
     return Site.stretch(g, taper)
 
 
+def lane_overlap_m(area: BaseGeometry, lanes: list[Lane], tree: shapely.STRtree, reach_m: float) -> float:
+    """Longest stretch of one lane centreline within `reach_m` of `area` (metres): how well a drive
+    planned over the change (changedet.synth.drives.plan_traversals) passes it."""
+    zone = area.buffer(reach_m)
+    hits = tree.query(zone, predicate="intersects")
+    return max((lanes[int(k)].centerline.intersection(zone).length for k in hits), default=0.0)
+
+
 def apply_world_changes(
     world_or_elements: World | list[MapElement],
     n_changes: int,
@@ -751,13 +795,18 @@ def apply_world_changes(
     mix: M.ChangeMix | None = None,
     min_separation_m: float = 30.0,
     config: WorldChangeConfig = WorldChangeConfig(),
+    lanes: list[Lane] | None = None,
 ) -> tuple[list[MapElement], list[ChangeRecord]]:
     """Apply `n_changes` localised changes, types drawn from `mix` (None: `default_mix()`, TbV).
 
     Each change is placed where its affected area stays at least `min_separation_m` from every
-    earlier change's. Raises ChangeNotApplicable when the map has no room for that many.
+    earlier change's. With `lanes` (the lane graph drives follow), a change is only placed where a lane
+    runs through it (`config.min_lane_overlap_m`, checked on the lanes as changed so far), so the fleet
+    can see it. Raises ChangeNotApplicable, saying how many fit, when the map has no room for that many.
     """
     elements = list(world_or_elements.elements if isinstance(world_or_elements, World) else world_or_elements)
+    lanes_now = list(lanes) if lanes is not None else None
+    lane_tree = shapely.STRtree([ln.centerline for ln in lanes_now]) if lanes_now else None
     mix = mix if mix is not None else M.default_mix()
     sizes = mix.sizes
     length = sizes.site_length_m + 2 * sizes.taper_m
@@ -799,6 +848,12 @@ def apply_world_changes(
                     continue
                 if not rec.changed_ids:
                     continue
+                if lanes_now is not None:
+                    after = rec.lane_edit(lanes_now) if rec.lane_edit is not None else lanes_now
+                    ltree = lane_tree if after is lanes_now else shapely.STRtree([ln.centerline for ln in after])
+                    if not after or lane_overlap_m(rec.area, after, ltree, config.lane_reach_m) < config.min_lane_overlap_m:
+                        continue  # no drive would pass over it: another site
+                    lanes_now, lane_tree = after, ltree
                 elements = new
                 records.append(rec)
                 taken = shapely.union_all([taken, rec.area]) if not taken.is_empty else rec.area
@@ -807,8 +862,10 @@ def apply_world_changes(
             if placed:
                 break
         if not placed:
-            raise ChangeNotApplicable(f"placed only {i} of {n_changes} world changes (min_separation_m="
-                                      f"{min_separation_m}); the map may be too small")
+            where = " where a lane passes" if lanes is not None else ""
+            raise ChangeNotApplicable(f"only {i} of {n_changes} world changes fit on this map (each needs a site"
+                                      f"{where}, {min_separation_m:g} m from the others); ask for --changes {i} "
+                                      f"or fewer")
     return elements, records
 
 
@@ -830,6 +887,7 @@ __all__ = [
     "WorldChangeConfig",
     "add_lane",
     "apply_world_changes",
+    "lane_overlap_m",
     "bernstein_bump",
     "delete_crosswalk",
     "delete_divider",

@@ -36,6 +36,7 @@ from shapely.geometry.base import BaseGeometry
 from changedet.logs import GT_SUFFIX, GroundTruth, LogMeta, Poses, write_ground_truth, write_log
 from changedet.synth.changes import ChangeRecord, apply_world_changes
 from changedet.synth.drives import NS_PER_DAY, NS_PER_S, Drive, DriveConfig, LaneGraph, plan_traversals
+from changedet.synth.lane_edits import lanes_after
 from changedet.synth.mix import ChangeMix
 from changedet.synth.sensor import SensorConfig, dashed_flags, observed_mask, render_frame
 from mapstore.crs import Region
@@ -94,6 +95,7 @@ class Scenario:
     records: list[ChangeRecord]
     plan: list[PlannedDrive]
     config: SimulateConfig
+    true_lanes: list[Lane] = field(default_factory=list)  # the lane graph of the true world (drives follow it)
 
     @property
     def scenario_id(self) -> str:
@@ -136,9 +138,10 @@ def make_scenario(prior: list[MapElement], lanes: list[Lane], region: Region, ba
     if not prior:
         raise ValueError(f"region {region.name}: the prior map is empty")
     true_elements, records = apply_world_changes(prior, cfg.n_changes, np.random.default_rng([cfg.seed, 0]),
-                                                 cfg.mix, cfg.min_separation_m)
+                                                 cfg.mix, cfg.min_separation_m, lanes=lanes)
+    true_lanes = lanes_after(list(lanes), [r.lane_edit for r in records])  # an added lane is driven too
     rng = np.random.default_rng([cfg.seed, 1])
-    graph = LaneGraph(lanes, cfg.drive)
+    graph = LaneGraph(true_lanes, cfg.drive)
     per_night = _drives_per_night(cfg.n_drives, cfg.nights)
     n_cover = [round(cfg.changed_share * n) if records else 0 for n in per_night]
     # one round robin over the change sites across all nights, so every site gets its share
@@ -155,7 +158,7 @@ def make_scenario(prior: list[MapElement], lanes: list[Lane], region: Region, ba
         for i, (d, target) in enumerate(drives):
             log_id = f"{sid}-n{night:02d}-{i:03d}"
             plan.append(PlannedDrive(log_id, night, i, _on_day(d, night - 1), target))
-    return Scenario(region, base_version, list(prior), true_elements, records, plan, cfg)
+    return Scenario(region, base_version, list(prior), true_elements, records, plan, cfg, true_lanes)
 
 
 def scenario_from_store(store, region: str, cfg: SimulateConfig = SimulateConfig()) -> Scenario:
