@@ -545,12 +545,17 @@ def train_cmd(
                                         "model (fresh optimizer and schedule over --steps)."),
     no_segments: bool = typer.Option(False, "--no-segments", help="Train on worlds not cut into HD-map pieces "
                                      "(the first stage of the shipped checkpoints' recipe, docs/results.md)."),
+    stage: str = typer.Option("full", "--stage", help="full: the whole network; pace: the BEV encoder and PACE "
+                              "alone at a larger batch (then fine-tune the whole network from it with --init)."),
+    recipe: str = typer.Option("paper", "--recipe", help="paper: Syn-D-Maps bias on every prior, strict Eq. 2 labels; "
+                               "nightly: mostly correct priors with local changes, more towns, tolerant PACE labels."),
     as_json: bool = typer.Option(False, "--json"),
 ) -> None:
     """Train a model on the geography-split train set (resumes an interrupted run of the same --out)."""
     from changedet.model_zoo import parse_model, with_ablations
-    from changedet.synth.dataset import DatasetConfig
-    from changedet.training import RunConfig, finish, run_training
+    import dataclasses
+
+    from changedet.training import RECIPES, STAGES, RunConfig, finish, run_training
 
     try:
         model = with_ablations(model, no_vector_prior, no_scp, no_crm)
@@ -561,12 +566,19 @@ def train_cmd(
         fail("give --steps N or --minutes M (or both)")
     if init is not None and not init.is_file():
         fail(f"{init}: no such checkpoint to start from (--init)")
+    if stage not in STAGES:
+        fail(f"--stage must be one of {', '.join(STAGES)}, got {stage!r}")
+    if recipe not in RECIPES:
+        fail(f"--recipe must be one of {', '.join(RECIPES)}, got {recipe!r}")
     try:
         run = RunConfig(train_frames=train_frames)
-        data_cfg = DatasetConfig(train_segments=None) if no_segments else DatasetConfig()
+        rec = RECIPES[recipe]
+        data_cfg = dataclasses.replace(rec.data, train_segments=None) if no_segments else rec.data
+        labels = (rec.pace_tolerance_cells, rec.pace_ignore_cells)
         meta = finish(out, run) if finish_only else run_training(config, model, out, steps, minutes, run,
                                                                  data_cfg=data_cfg, do_validate=not no_validate,
-                                                                 range_name=range_name, init=init)
+                                                                 range_name=range_name, init=init, stage=stage,
+                                                                 pace_labels=labels)
     except ValueError as e:
         fail(str(e))
     if as_json:

@@ -35,9 +35,43 @@ from changedet.model_zoo import (
     spec_of,
 )
 from changedet.paths import project_data_dir
-from changedet.synth.dataset import TRAIN_WORLDS, DatasetConfig, build_split, validation_maps
+from changedet.synth.dataset import DatasetConfig, build_split, validation_maps
 from changedet.synth.pg_inputs import PGInputConfig, build_pg_split
+from models.losses import pace_stage_losses
+from models.priormaskmap import PACEStage
 from models.train import TrainConfig, config_to_dict, plot_losses, read_checkpoint, save_weights, train
+
+STAGES: tuple[str, ...] = ("full", "pace")  # the whole network, or encoder + PACE alone (PACE-first stage)
+PACE_STAGE_BATCH = 16  # ours: the PACE stage's batch (a dense head alone: 4x the full network's batch of 4)
+
+# The nightly recipe's training geography: the OSM extracts of the shared data (towns in six countries)
+# beside Kotka and the procedural junctions. Held out of training: Helsinki (the demo's world, so the demo
+# runs on geography the network never saw) and Moscow (the town the recipe is chosen on).
+NIGHTLY_WORLDS: tuple[str, ...] = (
+    "osm:kotka", "osm:osm/bautzen.osm", "osm:osm/berlin-siegessaeule.osm.gz", "osm:osm/krems.osm.gz",
+    "osm:osm/monaco.osm.gz", "osm:osm/north-bayreuth.osm.gz", "osm:osm/andorra.osm.pbf", "procedural")
+NIGHTLY_WORLD_WEIGHTS: tuple[float, ...] = (0.12, 0.06, 0.08, 0.14, 0.14, 0.14, 0.12, 0.20)  # ~ by road length
+HELD_OUT_WORLDS: tuple[str, ...] = ("osm:helsinki", "osm:osm/moscow.osm.gz")
+
+
+@dataclass(frozen=True)
+class Recipe:
+    """What a training run learns from: its data (worlds, prior mix) and its PACE labels."""
+
+    name: str
+    data: DatasetConfig
+    pace_tolerance_cells: int = 0  # models.pace.tolerant_pace_labels; 0 and 0 = the paper's Eq. 2
+    pace_ignore_cells: int = 0
+
+
+RECIPES: dict[str, Recipe] = {
+    # the seed paper's: Syn-D-Maps topology bias on every prior, strict Eq. 2 labels (the shipped checkpoints)
+    "paper": Recipe("paper", DatasetConfig()),
+    # what the network meets at night: mostly correct priors, local changes, more towns, tolerant labels
+    # (1 cell = 0.3 m reliable, 2 more cells ignored, so a 0.9 m re-striping is still erroneous)
+    "nightly": Recipe("nightly", DatasetConfig(prior_mix="nightly", train_worlds=NIGHTLY_WORLDS,
+                                               train_world_weights=NIGHTLY_WORLD_WEIGHTS), 1, 2),
+}
 
 
 @dataclass(frozen=True)
@@ -75,13 +109,17 @@ def run_training(config: str = "tiny", variant: str = "priormaskmap", out: Path 
                  data_cfg: DatasetConfig = DatasetConfig(), train_cfg: TrainConfig | None = None,
                  do_validate: bool = True, progress: bool = True, range_name: str = "60x30",
                  model_cfg: AnyConfig | None = None, pg_cfg: PGInputConfig = PGInputConfig(),
-                 init: Path | str | None = None) -> dict:
+                 init: Path | str | None = None, stage: str = "full",
+                 pace_labels: tuple[int, int] | None = None) -> dict:
     """Train (resuming if a resume file exists), save weights, validate, write the JSON; returns it.
 
     variant: a model name (changedet.model_zoo, ablations included); range_name: PGMapNet's range;
     model_cfg: a config to use instead of the named one (tests: a smaller network); init: a checkpoint
     of the same model to start from (fine-tuning: its weights, a fresh optimizer and schedule; the
-    JSON records it and the total steps)."""
+    JSON records it and the total steps); stage: "full" or "pace" (encoder + PACE alone, PACE_STAGE_BATCH);
+    pace_labels: (tolerance, ignore) cells of the PACE labels, set on the network's config (a recipe's)."""
+    if stage not in STAGES:
+        raise ValueError(f"unknown stage {stage!r}; expected one of {', '.join(STAGES)}")
     torch.set_num_threads(run.threads)
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -89,7 +127,8 @@ def run_training(config: str = "tiny", variant: str = "priormaskmap", out: Path 
     if train_cfg is None:
         if steps is None and minutes is None:
             raise ValueError("give --steps or --minutes (or both)")
-        train_cfg = TrainConfig(max_steps=steps, max_minutes=minutes)
+        train_cfg = TrainConfig(max_steps=steps, max_minutes=minutes,
+                                batch_size=PACE_STAGE_BATCH if stage == "pace" else TrainConfig.batch_size)
     spec = spec_of(model_cfg) if model_cfg is not None else parse_model(variant, config, range_name)
     model_cfg = spec.cfg
     if init is None:
@@ -99,6 +138,11 @@ def run_training(config: str = "tiny", variant: str = "priormaskmap", out: Path 
         model_cfg = spec.cfg
         model.train()
     pg = is_pgmapnet(model)
+    if pace_labels is not None and not pg:
+        model.cfg = model_cfg = dataclasses.replace(model.cfg, pace_tolerance_cells=pace_labels[0],
+                                                    pace_ignore_cells=pace_labels[1])
+    if stage == "pace" and (pg or model_cfg.variant != "priormaskmap"):
+        raise ValueError(f"--stage pace trains PriorMaskMap's PACE; {spec.name} has none")
     t0 = time.perf_counter()
     if pg:
         ds = build_pg_split("train", run.train_frames, run.train_seed, "train", True, network_grid(model), data_cfg,
@@ -108,15 +152,21 @@ def run_training(config: str = "tiny", variant: str = "priormaskmap", out: Path 
     gen_s = time.perf_counter() - t0
     print(f"[train] {len(ds)} training frames ready in {gen_s:.0f} s; model {spec.name} "
           f"({sum(p.numel() for p in model.parameters()):,} parameters)", flush=True)
-    res = train(model, lambda start: ds.forever(train_cfg.batch_size, start), train_cfg, paths["resume"], paths["csv"],
-                loss_fn=loss_function(model), progress=progress)
+    if stage == "pace":
+        trainee, loss_fn = PACEStage(model), (lambda out, batch: pace_stage_losses(out, batch, model.cfg))
+    else:
+        trainee, loss_fn = model, loss_function(model)
+    res = train(trainee, lambda start: ds.forever(train_cfg.batch_size, start), train_cfg, paths["resume"],
+                paths["csv"], loss_fn=loss_fn, progress=progress)
     plot_losses(paths["csv"], paths["png"])
     meta = {
         "config": config, "model": spec.name, "family": spec.family,
         "variant": spec.family if pg else model_cfg.variant,
         "range": model_cfg.range_name if pg else "60x30", "model_config": config_to_dict(model_cfg),
         "train_config": config_to_dict(train_cfg),
-        "data": {"train_worlds": list(TRAIN_WORLDS), "train_frames": len(ds), "train_seed": run.train_seed,
+        "stage": stage,
+        "data": {"train_worlds": list(data_cfg.train_worlds), "train_frames": len(ds), "train_seed": run.train_seed,
+                 "prior_mix": data_cfg.prior_mix,
                  "bias": f"topology types {list(data_cfg.train_biases)} drawn per sample, ratio {data_cfg.bias_ratio}",
                  "val_maps": [str(p.name) for p in validation_maps()], "val_frames": run.val_frames,
                  "val_seed": run.val_seed, "dataset_config": dataclasses.asdict(data_cfg)},
@@ -160,4 +210,5 @@ def finish(out: Path | str, run: RunConfig = RunConfig(), data_cfg: DatasetConfi
     return meta
 
 
-__all__ = ["RunConfig", "finish", "run_training", "side_paths", "validate"]
+__all__ = ["HELD_OUT_WORLDS", "NIGHTLY_WORLDS", "RECIPES", "STAGES", "Recipe", "RunConfig", "finish", "run_training",
+           "side_paths", "validate"]

@@ -53,6 +53,9 @@ class ModelConfig:
     mix_alpha: float = 0.5  # paper Eq. 3: patch ~ Bernoulli(0.5) takes the GT raster
     mix_patch: int = 20  # ours: Eq. 3 patch size in cells (6 m x 6 m)
     pace_focal_gamma: float = 2.0  # ours: focal loss gamma (RetinaNet value), paper names focal loss
+    # ours: training labels with a tolerance (models.pace.tolerant_pace_labels); 0 and 0 = the paper's Eq. 2
+    pace_tolerance_cells: int = 0  # a prior cell this close (0.3 m cells) to a true line is reliable
+    pace_ignore_cells: int = 0  # then this many cells of ignore band before a cell counts as erroneous
 
     # --- DPQG (paper Eq. 4-9) ---------------------------------------------------------------
     tau_occ: float = 0.5  # ours: Eq. 6 occupancy threshold tau in C_mask = [(1 - m_empty) > tau, m_rel > m_err]

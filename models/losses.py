@@ -17,7 +17,7 @@ import torch.nn.functional as F
 
 from models.config import ModelConfig
 from models.matcher import HungarianMatcher
-from models.pace import EMPTY, pace_labels
+from models.pace import EMPTY, IGNORE, tolerant_pace_labels
 
 COS_EPS = 1e-6  # cosine similarity epsilon for zero-length edges
 
@@ -35,6 +35,23 @@ def softmax_focal_loss(logits: torch.Tensor, labels: torch.Tensor, gamma: float)
     """logits (B, K, H, W), labels (B, H, W) long -> (B, H, W) per-cell multi-class focal loss."""
     logp = F.log_softmax(logits, dim=1).gather(1, labels[:, None]).squeeze(1)  # (B, H, W)
     return -(1 - logp.exp()).pow(gamma) * logp
+
+
+def pace_loss(pace_logits: torch.Tensor, gt_raster: torch.Tensor, prior_raster: torch.Tensor,
+              cfg: ModelConfig) -> torch.Tensor:
+    """PACE focal loss: logits (B, 3, H, W) against the labels (Eq. 2, or its tolerant form when the config
+    sets a tolerance) of the raster PACE saw (B, 3, H, W); normalised by the non-empty labelled cells."""
+    labels = tolerant_pace_labels(gt_raster, prior_raster, cfg.pace_tolerance_cells, cfg.pace_ignore_cells)
+    valid = labels != IGNORE  # (B, H, W)
+    per_cell = softmax_focal_loss(pace_logits, labels.clamp(min=0), cfg.pace_focal_gamma) * valid
+    n_fg = ((labels != EMPTY) & valid).sum().clamp(min=1)
+    return cfg.w_pace * per_cell.sum() / n_fg
+
+
+def pace_stage_losses(outputs: dict, batch: dict, cfg: ModelConfig) -> dict[str, torch.Tensor]:
+    """The PACE-first stage's loss (models.priormaskmap.PACEStage outputs): the PACE term alone."""
+    pace = pace_loss(outputs["pace_logits"], batch["gt_raster"].float(), outputs["prior_raster_used"], cfg)
+    return {"pace": pace, "total": pace}
 
 
 def build_matcher(cfg: ModelConfig) -> HungarianMatcher:
@@ -114,8 +131,6 @@ def compute_losses(outputs: dict, batch: dict, cfg: ModelConfig) -> dict[str, to
             outputs["seg_logits"], gt_raster, pos_weight=pos_w
         )
         if outputs.get("pace_logits") is not None:
-            labels = pace_labels(gt_raster, outputs["prior_raster_used"])  # Eq. 2 on what PACE saw
-            n_fg = (labels != EMPTY).sum().clamp(min=1)
-            losses["pace"] = cfg.w_pace * softmax_focal_loss(outputs["pace_logits"], labels, cfg.pace_focal_gamma).sum() / n_fg
+            losses["pace"] = pace_loss(outputs["pace_logits"], gt_raster, outputs["prior_raster_used"], cfg)
     losses["total"] = sum(losses.values())
     return losses

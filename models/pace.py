@@ -27,6 +27,7 @@ from models.config import ModelConfig
 from models.encoder import conv_gn_relu
 
 RELIABLE, ERRONEOUS, EMPTY = 0, 1, 2  # PACE channel order
+IGNORE = -1  # label of the cells the PACE loss skips (the ignore band of tolerant labels)
 OCC_THRESHOLD = 0.5  # a raster cell counts as occupied above this (rasters are {0, 1})
 
 
@@ -39,6 +40,39 @@ def pace_labels(gt_raster: torch.Tensor, prior_raster: torch.Tensor) -> torch.Te
     labels = torch.full(occ_gt.shape, EMPTY, dtype=torch.long, device=gt_raster.device)
     labels[occ_gt & occ_p] = RELIABLE
     labels[occ_gt ^ occ_p] = ERRONEOUS
+    return labels
+
+
+def _near(occ: torch.Tensor, cells: int) -> torch.Tensor:
+    """(B, H, W) bool -> cells within `cells` (Chebyshev distance) of an occupied one."""
+    if cells <= 0:
+        return occ
+    return F.max_pool2d(occ[:, None].float(), 2 * cells + 1, stride=1, padding=cells)[:, 0] > 0
+
+
+def tolerant_pace_labels(gt_raster: torch.Tensor, prior_raster: torch.Tensor, tolerance_cells: int,
+                         ignore_cells: int) -> torch.Tensor:
+    """Eq. 2 with a tolerance (ours, training labels). (B, C, H, W) rasters -> (B, H, W) long labels.
+
+    A prior cell within `tolerance_cells` of a true line (and a true-line cell within it of the prior) is
+    reliable; one more than tolerance + `ignore_cells` away is erroneous; in between it is IGNORE, so a
+    label never rewards hitting one exact 0.3 m cell. Unoccupied cells are empty. With both 0 this is
+    Eq. 2 exactly (`pace_labels`); evaluation always reports the strict Eq. 2 IoU."""
+    if tolerance_cells < 0 or ignore_cells < 0:
+        raise ValueError(f"tolerant_pace_labels: cells must be >= 0, got {tolerance_cells}, {ignore_cells}")
+    if tolerance_cells == 0 and ignore_cells == 0:
+        return pace_labels(gt_raster, prior_raster)
+    if gt_raster.shape != prior_raster.shape:
+        raise ValueError(f"pace_labels: GT raster {tuple(gt_raster.shape)} != prior raster {tuple(prior_raster.shape)}")
+    occ_gt = (gt_raster > OCC_THRESHOLD).any(dim=1)  # (B, H, W)
+    occ_p = (prior_raster > OCC_THRESHOLD).any(dim=1)  # (B, H, W)
+    far = tolerance_cells + ignore_cells
+    reliable = (occ_p & _near(occ_gt, tolerance_cells)) | (occ_gt & _near(occ_p, tolerance_cells))
+    erroneous = (occ_p & ~_near(occ_gt, far)) | (occ_gt & ~_near(occ_p, far))
+    labels = torch.full(occ_gt.shape, EMPTY, dtype=torch.long, device=gt_raster.device)
+    labels[occ_gt | occ_p] = IGNORE
+    labels[erroneous] = ERRONEOUS
+    labels[reliable] = RELIABLE
     return labels
 
 

@@ -200,6 +200,35 @@ class PriorMaskMap(nn.Module):
         return out
 
 
+class PACEStage(nn.Module):
+    """The PACE-first training stage (ours): the network's BEV encoder and PACE U-Net only, no decoder.
+
+    A dense per-cell head trains many times faster alone than inside the whole network (no Hungarian
+    matching, no decoder), so it can see far more frames at a larger batch; the whole network is then
+    fine-tuned from it. It shares the modules of `net` (parameter names "encoder.*", "pace.*" as in the
+    network), so training it trains them in place and the network is saved as usual.
+    """
+
+    def __init__(self, net: PriorMaskMap) -> None:
+        super().__init__()
+        if net.cfg.variant != "priormaskmap":
+            raise ValueError(f"the PACE stage needs a PriorMaskMap variant with PACE, got {net.cfg.variant!r}")
+        self.cfg = net.cfg
+        self.encoder = net.encoder
+        self.pace = net.pace
+
+    def forward(self, batch: dict) -> dict:
+        """batch sensor (B, 3, H, W), prior_raster (B, 3, H, W), gt_raster in training (Eq. 3 mixing)
+        -> pace_logits (B, 3, H, W) and prior_raster_used (B, 3, H, W), the raster PACE saw."""
+        cfg = self.cfg
+        sensor = batch["sensor"]
+        f_bev, stem = self.encoder(sensor)  # (B, C, h, w), (B, C_stem, H, W)
+        raster = batch["prior_raster"].to(sensor.dtype)  # (B, 3, H, W)
+        if self.training and cfg.mix_alpha > 0 and batch.get("gt_raster") is not None:
+            raster = mix_prior_raster(raster, batch["gt_raster"].to(raster.dtype), cfg.mix_patch, cfg.mix_alpha)
+        return {"pace_logits": self.pace(f_bev, stem, raster), "prior_raster_used": raster}
+
+
 def build_model(cfg: ModelConfig) -> PriorMaskMap:
     return PriorMaskMap(cfg)
 

@@ -8,6 +8,9 @@ PriorMaskMap trains with 0.6); ``"random"`` draws one of the four uniformly per 
 paper trains. For ``"rotation"`` the whole frame rotates about the centroid of its points and `ratio` is
 the target fraction of points moved more than `BiasConfig.rotation_distance_m`. Output vectors are
 resampled to the input's point count (crossings as closed outlines, first point == last).
+
+`local_prior(vectors, rng)` is the nightly alternative: the truth with one or two small local world
+changes (the scenario engine's operators), what a mostly-correct stale map looks like.
 """
 
 from __future__ import annotations
@@ -21,6 +24,7 @@ import shapely
 from shapely.geometry import LineString, Polygon
 
 from changedet.synth import changes as C
+from changedet.synth import mix as M
 from changedet.synth.lanegroups import find_lane_groups
 from mapstore.elements import PED_CROSSING, MapElement
 from models.bev import NUM_POINTS, resample_polyline
@@ -130,4 +134,55 @@ def biased_prior(
     return out + passthrough, records
 
 
-__all__ = ["BIAS_TYPES", "TOPOLOGY_BIASES", "BiasConfig", "Vector", "biased_prior"]
+@dataclass(frozen=True)
+class LocalChangeConfig:
+    """Local changes of one frame's prior: the world-change operators of a scenario, sized for a 60 m frame.
+
+    Every kind the scenario engine makes at night (weights: TbV's lane-geometry / crosswalk frequencies for
+    those three, the rest one share each between them): the prior then differs from the truth in one to
+    `max_changes` small places, as a stale map does, instead of in 60 % of its lane groups."""
+
+    weights: tuple[tuple[str, float], ...] = (
+        (M.LANE_GEOMETRY_CHANGE, 0.30), (M.DELETE_CROSSWALK, 0.12), (M.INSERT_CROSSWALK, 0.12),
+        (M.DELETE_DIVIDER, 0.10), (M.LANE_ADDITION, 0.08), (M.LANE_REDUCTION, 0.08), (M.LANE_WIDENING, 0.06),
+        (M.LANE_NARROWING, 0.06), (M.LOCAL_WARP, 0.08))
+    max_changes: int = 2  # ours: 1..max_changes changes per frame
+    site_length_m: float = 10.0  # ours: full-effect stretch (a scenario uses 20 m; a frame is 60 m long)
+    taper_m: float = 5.0  # ours: ramps on each side (a scenario uses 10 m)
+    min_separation_m: float = 5.0  # ours: two changes of one frame stay this far apart
+    attempts_per_change: int = 8  # ours: site proposals per change (a frame has few lane groups; each costs ~5 ms)
+    type_draws_per_change: int = 2
+
+    def mix(self) -> M.ChangeMix:
+        return M.ChangeMix(dict(self.weights), M.ChangeSizes(site_length_m=self.site_length_m, taper_m=self.taper_m))
+
+
+def local_prior(vectors: Sequence[Vector], rng: np.random.Generator,
+                config: LocalChangeConfig = LocalChangeConfig()) -> tuple[list[Vector], list[C.ChangeRecord]]:
+    """The prior of one frame with 1..max_changes local world changes (ids "v<index>"); the vectors as they
+    are when the frame has no site for any (a short or empty street)."""
+    n_points = int(np.asarray(vectors[0][1]).shape[0]) if len(vectors) else NUM_POINTS
+    elements, passthrough, original = [], [], {}
+    for i, (cls, pts) in enumerate(vectors):
+        el = _vector_element(i, int(cls), pts)
+        if el is None:
+            passthrough.append((int(cls), np.asarray(pts, dtype=np.float64).copy()))
+        else:
+            elements.append(el)
+            original[el.id] = (int(cls), np.asarray(pts, dtype=np.float64).copy())
+    wcfg = C.WorldChangeConfig(attempts_per_change=config.attempts_per_change,
+                               type_draws_per_change=config.type_draws_per_change)
+    records: list[C.ChangeRecord] = []
+    for k in range(1 + int(rng.integers(config.max_changes)), 0, -1):  # fewer when the frame has no room
+        try:
+            elements, records = C.apply_world_changes(elements, k, rng, config.mix(), config.min_separation_m, wcfg)
+            break
+        except C.ChangeNotApplicable:
+            continue
+    changed = set().union(*[r.changed_ids for r in records]) if records else set()
+    out = [original[e.id] if e.id in original and e.id not in changed else _element_vector(e, n_points)
+           for e in elements]
+    return out + passthrough, records
+
+
+__all__ = ["BIAS_TYPES", "TOPOLOGY_BIASES", "BiasConfig", "LocalChangeConfig", "Vector", "biased_prior", "local_prior"]

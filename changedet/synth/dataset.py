@@ -30,7 +30,7 @@ import numpy as np
 import torch
 
 from changedet.paths import project_data_dir, shared_data_dir
-from changedet.synth.bias import TOPOLOGY_BIASES, biased_prior
+from changedet.synth.bias import TOPOLOGY_BIASES, LocalChangeConfig, biased_prior, local_prior
 from changedet.synth.drives import DriveConfig, plan_traversals
 from changedet.synth.procedural import ProceduralConfig, procedural_world
 from changedet.synth.sensor import SensorConfig, dashed_flags, render_frame
@@ -44,6 +44,33 @@ from models.bev import DEFAULT_GRID, BEVGrid, nearest_first, rasterize
 EVAL_BIASES: tuple[str, ...] = ("mixed",) + TOPOLOGY_BIASES + ("rotation", "none", "clean")
 TRAIN_WORLDS: tuple[str, ...] = ("osm:helsinki", "osm:kotka", "procedural")
 CACHE_VERSION = 1  # bump when the cached arrays change meaning
+
+
+PRIOR_MIXES: tuple[str, ...] = ("paper", "nightly")
+# DatasetConfig fields that change the priors or the choice of worlds, never one world's cached frames
+PRIOR_ONLY_FIELDS: tuple[str, ...] = ("prior_mix", "nightly", "train_worlds", "train_world_weights")
+
+
+@dataclass(frozen=True)
+class NightlyPriorMix:
+    """The nightly prior mix (DatasetConfig.prior_mix = "nightly"): shares of training priors that are the
+    true map, the truth with local world changes, and the paper's Syn-D-Maps topology bias.
+
+    Why these shares: at night ~98 % of tiles are correct and changes are local, so a network trained only
+    on priors with 60 % of lane groups changed learns that a prior is usually wrong (it calls 20-23 % of a
+    correct real map erroneous). Half the frames teach "a right prior is reliable"; a third teach small
+    local changes of every kind; a fifth keep the paper's large biases, so the decoder still learns to
+    correct a badly wrong prior (the mixed-bias benchmark)."""
+
+    clean: float = 0.5
+    local: float = 0.3
+    topology: float = 0.2
+    local_changes: LocalChangeConfig = LocalChangeConfig()
+
+    def __post_init__(self) -> None:
+        shares = (self.clean, self.local, self.topology)
+        if any(v < 0 for v in shares) or abs(sum(shares) - 1.0) > 1e-6:
+            raise ValueError(f"NightlyPriorMix shares must be >= 0 and sum to 1, got {shares}")
 
 
 @dataclass(frozen=True)
@@ -69,6 +96,18 @@ class DatasetConfig:
     procedural_variants: tuple[tuple[int, int, float], ...] = ((2, 2, 3.5), (1, 1, 3.25), (3, 2, 3.6), (1, 2, 3.0))
     # ours: the training worlds' lines cut into HD-map-length pieces (changedet.synth.segments); None: as generated
     train_segments: SegmentConfig | None = SegmentConfig()
+    # training priors: "paper" (a topology bias on every frame, ratio bias_ratio) or "nightly" (NightlyPriorMix)
+    prior_mix: str = "paper"
+    nightly: NightlyPriorMix = NightlyPriorMix()
+    # the training worlds (load_world names), with train_world_weights; osm:PATH may name a shared-data file
+    train_worlds: tuple[str, ...] = TRAIN_WORLDS
+
+    def __post_init__(self) -> None:
+        if self.prior_mix not in PRIOR_MIXES:
+            raise ValueError(f"DatasetConfig.prior_mix must be one of {', '.join(PRIOR_MIXES)}, got {self.prior_mix!r}")
+        if len(self.train_world_weights) != len(self.train_worlds):
+            raise ValueError(f"DatasetConfig: {len(self.train_world_weights)} train_world_weights for "
+                             f"{len(self.train_worlds)} train_worlds")
 
 
 @dataclass
@@ -168,8 +207,18 @@ def load_world(source: str | Path) -> World:
         return worlds[k]
     if text.startswith("osm:"):
         from changedet.synth.osm_world import build_osm_world
+        from mapstore.importers.osm import SHIPPED_EXTRACTS
 
-        _, w = build_osm_world(text)
+        name = text[4:]
+        if name.strip().lower() in SHIPPED_EXTRACTS:
+            src: str | Path = text
+        else:  # osm:PATH, an OSM extract (.osm, .osm.gz, .pbf); a relative path may be under the shared data
+            src = Path(name)
+            if not src.is_absolute() and not src.exists():
+                src = shared_data_dir() / name
+            if not src.is_file():
+                raise ValueError(f"{text}: no such OSM extract (nor under {shared_data_dir()})")
+        _, w = build_osm_world(src)
         w.name = text
         return w
     path = Path(text)
@@ -315,6 +364,8 @@ def cached_frames(source: str | Path, n_frames: int, seed: int, cfg: DatasetConf
     segments: cut the world's lines into pieces first (the training worlds; part of the cache key)."""
     cfg_key = asdict(cfg)
     cfg_key.pop("train_segments")  # only `segments` below changes what this world's frames hold
+    for name in PRIOR_ONLY_FIELDS:  # priors are made at batch time: base frames do not depend on them
+        cfg_key.pop(name)
     parts_key = {"v": CACHE_VERSION, "src": str(source), "seed": seed, "cfg": cfg_key,
                  "sensor": asdict(SensorConfig())}
     if segments is not None:
@@ -350,7 +401,7 @@ def build_split(split: str, n_frames: int, seed: int, bias: str = "train", cfg: 
     bias: "train" (topology type drawn per sample and epoch) or one of EVAL_BIASES; grid: the BEV grid.
     """
     if split == "train":
-        names = list(TRAIN_WORLDS)
+        names = list(cfg.train_worlds)
         weights = np.asarray(cfg.train_world_weights, np.float64)
         counts = _split_counts(n_frames, weights)
         parts = []
@@ -393,7 +444,15 @@ def make_prior(true_vectors: list[tuple[int, np.ndarray]], bias: str, rng: np.ra
         return []
     if not true_vectors:
         return []
-    if bias == "train":
+    if bias == "train" and cfg.prior_mix == "nightly":
+        u, mix = rng.random(), cfg.nightly
+        if u < mix.clean:
+            return [(c, np.asarray(p, np.float64).copy()) for c, p in true_vectors]
+        if u < mix.clean + mix.local:
+            prior, _ = local_prior(true_vectors, rng, mix.local_changes)
+            return [(c, p) for c, p in prior if len(p) >= 2]
+        kind = cfg.train_biases[int(rng.integers(len(cfg.train_biases)))]
+    elif bias == "train":
         kind = cfg.train_biases[int(rng.integers(len(cfg.train_biases)))]
     elif bias == "mixed":
         kind = TOPOLOGY_BIASES[int(rng.integers(len(TOPOLOGY_BIASES)))]

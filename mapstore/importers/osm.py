@@ -29,8 +29,10 @@ driving direction. ``lanes:forward`` / ``lanes:backward`` are kept where tagged.
 
 from __future__ import annotations
 
+import gzip
 import json
 import math
+import zlib
 import warnings
 import xml.etree.ElementTree as ET
 from array import array
@@ -255,7 +257,10 @@ def _tags_of(el: ET.Element) -> dict[str, str]:
     return {t.attrib.get("k", ""): t.attrib.get("v", "") for t in el.iter("tag")}
 
 
-def _read_xml(path: Path) -> OSMExtract:
+GZIP_MAGIC = b"\x1f\x8b"  # first two bytes of a gzip file (RFC 1952)
+
+
+def _read_xml(path: Path, gz: bool = False) -> OSMExtract:
     """Stream an OSM XML file (iterparse; every element cleared once read), so memory stays bounded.
 
     What is kept: every node's id and lon/lat in flat typed arrays (24 bytes a node, a fraction of the
@@ -263,6 +268,7 @@ def _read_xml(path: Path) -> OSMExtract:
     drivable / crossing ways with their node refs. The refs are resolved once the whole file is read
     (a node written after its way is found too; a node given twice keeps its last position, as a dict
     would). A malformed file raises ImportFormatError with the line and column, before anything is returned.
+    gz: the file is gzipped OSM XML (``.osm.gz``), decompressed while it streams.
     """
     node_id, node_lonlat = array("q"), array("d")  # (N,) ids and (2N,) lon, lat, lon, ... in document order
     ext = OSMExtract(path=path, ways=[])
@@ -270,7 +276,7 @@ def _read_xml(path: Path) -> OSMExtract:
     root: ET.Element | None = None
     depth = 0
     try:
-        for event, el in ET.iterparse(path, events=("start", "end")):
+        for event, el in ET.iterparse(gzip.open(path, "rb") if gz else path, events=("start", "end")):
             if event == "start":
                 if root is None:
                     root = el
@@ -308,6 +314,8 @@ def _read_xml(path: Path) -> OSMExtract:
                 root.clear()  # the top-level element just read: let the tree forget it
     except ET.ParseError as e:  # expat's message ends with the line and column
         raise ImportFormatError(f"{path}: not well-formed OSM XML ({e})") from None
+    except (OSError, EOFError, zlib.error) as e:  # a truncated or corrupt gzip stream
+        raise ImportFormatError(f"{path}: not a readable gzipped OSM XML file ({type(e).__name__}: {e})") from None
     # views on the arrays' buffers, no copies
     ids = np.frombuffer(node_id, dtype=np.int64) if len(node_id) else np.zeros(0, np.int64)  # (N,)
     lonlat = (np.frombuffer(node_lonlat, dtype=np.float64) if len(node_lonlat) else np.zeros(0)).reshape(-1, 2)
@@ -334,13 +342,16 @@ def _read_xml(path: Path) -> OSMExtract:
 
 
 def load_osm(source: str | Path) -> OSMExtract:
-    """Parse an OSM source (``osm:NAME`` or a ``.pbf`` / ``.osm`` path) once; WGS84, drivable ways only."""
+    """Parse an OSM source (``osm:NAME`` or a ``.pbf`` / ``.osm`` / ``.osm.gz`` path) once; WGS84, drivable ways only."""
     path = resolve_osm_source(source)
     if path.stat().st_size == 0:
         raise ImportFormatError(f"{path}: empty file")
     with open(path, "rb") as f:
-        head = f.read(64).lstrip()
-    ext = _read_xml(path) if head.startswith(b"<") else _read_pbf(path)
+        head = f.read(64)
+    if head.startswith(GZIP_MAGIC):
+        ext = _read_xml(path, gz=True)
+    else:
+        ext = _read_xml(path) if head.lstrip().startswith(b"<") else _read_pbf(path)
     if not ext.ways:
         raise ImportFormatError(f"{path}: no drivable OSM ways (highway=*) found")
     return ext
