@@ -75,7 +75,9 @@ def test_counts_match_the_raw_archives(raw, results):
             for k in ("left", "right")
         )
         assert len(by_cls[DIVIDER]) < painted_total, "shared boundaries must appear once"
-        assert len(by_cls[PED_CROSSING]) == n_xw and len(by_cls[BOUNDARY]) == n_da and len(res.lanes) == n_seg
+        assert len(by_cls[PED_CROSSING]) == n_xw and len(res.lanes) == n_seg
+        assert {e.attrs["drivable_area"] for e in by_cls[BOUNDARY]} == set(data["drivable_areas"])  # each outline,
+        assert len(by_cls[BOUNDARY]) >= n_da  # cut into pieces at the seams with its neighbours
         assert res.region.name == "av2_pit" and res.source == f"av2:{log8}"
 
 
@@ -102,8 +104,12 @@ def test_geometry_is_the_raw_city_frame(raw, results):
             elif e.cls == BOUNDARY:
                 ring = _pts(raw[log8]["drivable_areas"][e.attrs["drivable_area"]]["area_boundary"])
                 coords = np.asarray(e.geom.coords)
-                assert e.geom.is_closed
-                np.testing.assert_array_equal(coords[: len(ring)], ring)
+                if e.attrs.get("seam_cut"):  # a piece of the outline, between seams with other areas
+                    assert shapely.LineString(np.vstack([ring, ring[:1]])).distance(shapely.Point(coords[0])) < 1e-6
+                    assert shapely.LineString(np.vstack([ring, ring[:1]])).buffer(1e-6).contains(e.geom)
+                else:
+                    assert e.geom.is_closed
+                    np.testing.assert_array_equal(coords[: len(ring)], ring)
             else:
                 xw = raw[log8]["pedestrian_crossings"][e.attrs["crossing"]]
                 corners = np.vstack([_pts(xw["edge1"]), _pts(xw["edge2"])])
@@ -211,8 +217,10 @@ MIN_SHARE = 0.85
 SHIFT_CONTROL_M = 1.0  # shifting one archive east by this much must break the match (lanes are ~3.5 m apart)
 
 
-def _da_union(elements):
-    return shapely.union_all([Polygon(e.geom.coords) for e in elements if e.cls == BOUNDARY])
+def _da_union(raw_archive):
+    """The drivable area of one archive (its outlines as polygons; the elements keep only the kerbs)."""
+    return shapely.union_all([Polygon(_pts(a["area_boundary"])).buffer(0)
+                              for a in raw_archive["drivable_areas"].values()])
 
 
 def _lane_area(lanes):
@@ -238,7 +246,7 @@ def _divider_share(ea, eb, area, shift=0.0) -> tuple[float, int]:
     return ok / max(n, 1), n
 
 
-def test_overlapping_pair_shows_the_same_streets(av2_dir, tmp_path):
+def test_overlapping_pair_shows_the_same_streets(av2_dir, tmp_path, raw):
     store_mod = pytest.importorskip("mapstore.store")
     ra, rb = read_av2(_archive(av2_dir, "7fab2350")), read_av2(_archive(av2_dir, "3bffdcff"))
     with store_mod.MapStore.open(tmp_path / "map.duckdb") as store:
@@ -252,7 +260,7 @@ def test_overlapping_pair_shows_the_same_streets(av2_dir, tmp_path):
     la = [ln for ln in lanes if ln.id.startswith("av2:7fab2350:")]
     lb = [ln for ln in lanes if ln.id.startswith("av2:3bffdcff:")]
 
-    overlap = _da_union(ea).intersection(_da_union(eb))
+    overlap = _da_union(raw["7fab2350"]).intersection(_da_union(raw["3bffdcff"]))
     assert overlap.area > 5000  # README: about 9,000 m^2
 
     # Lanes of A crossing the overlap: nearest lane of B by Hausdorff.
@@ -277,3 +285,15 @@ def test_overlapping_pair_shows_the_same_streets(av2_dir, tmp_path):
         if best > 0:
             ious.append(best)
     assert len(ious) >= 4 and min(ious) > 0.95, ious
+
+
+def test_no_boundary_at_the_seams_between_drivable_areas(raw, results):
+    """Adjacent drivable-area polygons share edges inside the road: those seams are not kerbs."""
+    for log8, res in results.items():
+        areas = [shapely.Polygon(_pts(a["area_boundary"])).buffer(0) for a in raw[log8]["drivable_areas"].values()]
+        inner = shapely.union_all(areas).buffer(-0.5)
+        bounds = [e.geom for e in res.elements if e.cls == BOUNDARY]
+        total = sum(g.length for g in bounds)
+        raw_len = sum(a.exterior.length for a in areas)
+        assert sum(g.intersection(inner).length for g in bounds) < 1e-6 * total
+        assert 0.9 * raw_len < total < 0.99 * raw_len  # 4-7 % of the outline length were seams

@@ -788,6 +788,24 @@ def lane_overlap_m(area: BaseGeometry, lanes: list[Lane], tree: shapely.STRtree,
     return max((lanes[int(k)].centerline.intersection(zone).length for k in hits), default=0.0)
 
 
+def _type_order(mix: M.ChangeMix, rng: np.random.Generator, draws: int):
+    """Change types to try for one change: `draws` draws from the mix (its frequencies), then every type of
+    the mix not drawn yet, in a weighted random order, so a change is placed when any type of the mix fits
+    somewhere (an AV2 map has few stretches long enough for a re-striping, but crossings to delete)."""
+    tried = []
+    for _ in range(draws):
+        t = mix.sample(rng)
+        tried.append(t)
+        yield t
+    rest = {t: w for t, w in mix.probabilities().items() if t not in tried}
+    while rest:
+        types = sorted(rest)
+        p = np.array([rest[t] for t in types])
+        t = types[int(rng.choice(len(types), p=p / p.sum()))]
+        del rest[t]
+        yield t
+
+
 def apply_world_changes(
     world_or_elements: World | list[MapElement],
     n_changes: int,
@@ -814,8 +832,7 @@ def apply_world_changes(
     taken = Polygon()
     for i in range(n_changes):
         placed = False
-        for _ in range(config.type_draws_per_change):
-            t = mix.sample(rng)
+        for t in _type_order(mix, rng, config.type_draws_per_change):
             tree = shapely.STRtree([e.geom for e in elements])
             for _ in range(config.attempts_per_change):
                 site, patch = None, None

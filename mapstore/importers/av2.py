@@ -56,6 +56,11 @@ class AV2Config:
     # beyond this are not city-frame metres (e.g. raw UTM eastings or lat/lon mixed up).
     max_abs_coord_m: float = 100_000.0
     log_id_chars: int = 8  # element ids use the first 8 characters of the log id, as the data README does
+    # A drivable-area outline inside the union of the drivable areas is a seam between two adjacent polygons,
+    # not a road boundary (4-7 % of the outline length of the shared logs): parts of an outline further than
+    # this inside the union are dropped (0.2 m: the outlines of two touching polygons differ by centimetres).
+    seam_inset_m: float = 0.2
+    min_boundary_piece_m: float = 1.0  # shorter outline pieces left between seams are dropped as slivers
 
 
 def _fail(path: Path, where: str, what: str) -> ImportFormatError:
@@ -188,6 +193,28 @@ def centerline_between(left: np.ndarray, right: np.ndarray) -> tuple[np.ndarray,
     return (lr + rr) / 2.0, width
 
 
+def _boundaries_without_seams(outlines: list[tuple[Any, LineString]], pre: str, log_id: str,
+                              cfg: AV2Config) -> list[MapElement]:
+    """Boundary elements of the drivable-area outlines, without the seams between adjacent areas.
+
+    An outline that lies on the edge of the union of all drivable areas stays one closed element
+    ``<log8>:da<id>``; one cut by seams becomes its pieces along the edge, ``<log8>:da<id>.<k>``."""
+    union = shapely.union_all([shapely.make_valid(Polygon(line.coords)) for _, line in outlines]) if outlines else None
+    inner = union.buffer(-cfg.seam_inset_m) if union is not None else None
+    out = []
+    for aid, line in outlines:
+        attrs = {"source": "av2", "log": log_id, "drivable_area": aid}
+        if inner is None or inner.is_empty or not line.intersects(inner):
+            out.append(MapElement(id=f"{pre}:da{aid}", cls=BOUNDARY, geom=line, attrs=attrs))
+            continue
+        rest = shapely.line_merge(line.difference(inner))
+        pieces = [g for g in getattr(rest, "geoms", [rest]) if isinstance(g, LineString)
+                  and g.length >= cfg.min_boundary_piece_m]
+        for k, g in enumerate(pieces):
+            out.append(MapElement(id=f"{pre}:da{aid}.{k}", cls=BOUNDARY, geom=g, attrs=dict(attrs, seam_cut=True)))
+    return out
+
+
 def _crossing_polygon(path: Path, e1: np.ndarray, e2: np.ndarray, where: str) -> Polygon:
     """Polygon of a crossing from its two edges (either may run either way): a valid CCW polygon."""
     same = np.linalg.norm(e1[0] - e2[0]) + np.linalg.norm(e1[-1] - e2[-1])
@@ -287,6 +314,7 @@ def read_av2(
             )
         )
 
+    outlines: list[tuple[Any, LineString]] = []
     for aid, da in _records(archive, data, "drivable_areas"):
         where = f"drivable_areas[{aid}]"
         ring = _xy(
@@ -297,14 +325,8 @@ def read_av2(
         line = LineString(ring)
         if line.length <= 0 or Polygon(ring).area <= 0:
             raise _fail(archive, where, "degenerate drivable-area outline (zero area)")
-        elements.append(
-            MapElement(
-                id=f"{pre}:da{aid}",
-                cls=BOUNDARY,
-                geom=line,
-                attrs={"source": "av2", "log": log_id, "drivable_area": aid},
-            )
-        )
+        outlines.append((aid, line))
+    elements += _boundaries_without_seams(outlines, pre, log_id, cfg)
 
     if not elements and not lanes:
         raise _fail(

@@ -1,0 +1,94 @@
+"""Benchmark: how much of a CORRECT prior PACE calls erroneous (issue 15's first measure).
+
+At night ~98 % of the map is right. A PACE that calls correct prior cells erroneous makes the pipeline
+see change everywhere. Per map, frames are made as for validation (seeded drives, the project's sensor),
+the prior is the true map ("clean" bias), and the network's PACE argmax is read on every prior cell:
+
+  * false_erroneous: share of prior cells whose argmax is ERRONEOUS (per class too, the class of the
+    prior line in the cell: divider / ped_crossing / boundary);
+  * mean_p_erroneous: mean P(erroneous) over the prior cells.
+
+Maps: the real validation maps (never trained on) and training towns, among them the held-out ones
+(changedet.training.HELD_OUT_WORLDS: never trained on by the nightly recipe).
+
+    .venv/bin/python -m bench.bench_pace_clean [--checkpoint models/weights/priormaskmap_tiny.pt]
+        [--frames 40] [--seed 1000] [--maps val,osm:osm/moscow.osm.gz,osm:kotka] [--json-out F]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from changedet.benchmark import WEIGHTS_DIR
+from changedet.model_zoo import load_network
+from changedet.synth.dataset import DatasetConfig, FrameSet, cached_frames, collate, validation_maps
+from changedet.training import HELD_OUT_WORLDS
+from models.pace import ERRONEOUS, OCC_THRESHOLD
+
+CLASS_NAMES = ("divider", "ped_crossing", "boundary")
+
+
+@torch.no_grad()
+def false_erroneous(model, fs: FrameSet, batch_size: int = 8) -> dict:
+    """PACE on correct priors: share of prior cells called erroneous (all, per class) and mean P(err)."""
+    n_err, n_cells = np.zeros(4), np.zeros(4)  # per class 0..2, then all
+    p_sum = 0.0
+    for a in range(0, len(fs), batch_size):
+        batch = collate([fs.sample(i) for i in range(a, min(len(fs), a + batch_size))])
+        out = model(batch)
+        probs = out["pace_logits"].softmax(1)  # (B, 3, H, W)
+        err = probs.argmax(1) == ERRONEOUS  # (B, H, W)
+        occ = batch["prior_raster"] > OCC_THRESHOLD  # (B, 3, H, W) per class
+        anyocc = occ.any(1)  # (B, H, W)
+        for c in range(3):
+            n_cells[c] += float(occ[:, c].sum())
+            n_err[c] += float((occ[:, c] & err).sum())
+        n_cells[3] += float(anyocc.sum())
+        n_err[3] += float((anyocc & err).sum())
+        p_sum += float(probs[:, ERRONEOUS][anyocc].sum())
+    share = n_err / np.maximum(n_cells, 1)
+    return {"frames": len(fs), "false_erroneous": round(100 * share[3], 1),
+            "by_class": {CLASS_NAMES[c]: round(100 * share[c], 1) for c in range(3)},
+            "mean_p_erroneous": round(p_sum / max(n_cells[3], 1), 3), "prior_cells": int(n_cells[3])}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--checkpoint", type=Path, default=WEIGHTS_DIR / "priormaskmap_tiny.pt")
+    ap.add_argument("--frames", type=int, default=40, help="frames per map")
+    ap.add_argument("--seed", type=int, default=1000)
+    ap.add_argument("--maps", default="val," + ",".join(HELD_OUT_WORLDS) + ",osm:kotka",
+                    help="'val' (the real validation maps) and load_world names, comma-separated")
+    ap.add_argument("--json-out", type=Path, default=None)
+    args = ap.parse_args()
+    torch.set_num_threads(1)
+    model, _, _ = load_network(args.checkpoint)
+    model.eval()
+    cfg = DatasetConfig()
+    names: list[str | Path] = []
+    for m in args.maps.split(","):
+        names += validation_maps() if m == "val" else [m]
+    rows = {}
+    for name in names:
+        t0 = time.perf_counter()
+        fs = FrameSet(cached_frames(name, args.frames, args.seed, cfg), "clean", args.seed, cfg)
+        label = Path(str(name)).name
+        rows[label] = false_erroneous(model, fs) | {"seconds": round(time.perf_counter() - t0, 1)}
+        r = rows[label]
+        print(f"{label:45s} false erroneous {r['false_erroneous']:5.1f} %  (divider {r['by_class']['divider']}, "
+              f"crossing {r['by_class']['ped_crossing']}, boundary {r['by_class']['boundary']})  "
+              f"mean P(err) {r['mean_p_erroneous']:.3f}  [{r['frames']} frames]", flush=True)
+    if args.json_out:
+        args.json_out.parent.mkdir(parents=True, exist_ok=True)
+        args.json_out.write_text(json.dumps({"checkpoint": str(args.checkpoint), "seed": args.seed, "maps": rows},
+                                            indent=2))
+
+
+if __name__ == "__main__":
+    main()
