@@ -39,7 +39,7 @@ def echo_json(obj) -> None:
 
 # ---- map store: init / import / export (issue 2) ----
 
-IMPORT_FORMATS = ("av2", "lanelet2", "geojson", "osm")
+IMPORT_FORMATS = ("av2", "lanelet2", "geojson", "osm", "opendrive")
 NEW_REGION_FRAMES = ("utm", "tmerc")  # --crs choices for a GeoJSON import into a new region
 
 
@@ -69,6 +69,10 @@ def _read_source(fmt: str, path: str, region: str, store, crs: Optional[str]):
         from mapstore.importers.osm import read_osm_sd
 
         return read_osm_sd(path, region)
+    if fmt == "opendrive":
+        from mapstore.importers.opendrive import read_opendrive
+
+        return read_opendrive(path, region)
     from mapstore.crs import tmerc_region, utm_region_at
     from mapstore.geojson_io import geojson_centroid, read_geojson
 
@@ -102,9 +106,11 @@ def init_cmd(db: Path = typer.Option(..., "--db", help="DuckDB store file (creat
 
 
 @app.command("import")
-def import_cmd(fmt: str = typer.Argument(..., metavar="FORMAT", help="Source format: av2, lanelet2, geojson or osm."),
+def import_cmd(fmt: str = typer.Argument(..., metavar="FORMAT",
+                                         help="Source format: av2, lanelet2, geojson, osm or opendrive."),
                path: str = typer.Argument(..., help="AV2 log folder or map JSON, Lanelet2 .osm, GeoJSON file, "
-                                                    "or an OSM extract (.pbf/.osm or osm:helsinki)."),
+                                                    "an OSM extract (.pbf/.osm or osm:helsinki), "
+                                                    "or an OpenDRIVE .xodr / .xodr.gz."),
                db: Path = typer.Option(..., "--db", help="DuckDB store file (created if missing)."),
                region: str = typer.Option(..., "--region", help="Region to import into."),
                crs: Optional[str] = typer.Option(None, "--crs", help="GeoJSON into a NEW region: its frame, "

@@ -44,13 +44,18 @@ from models.train import TrainConfig, config_to_dict, plot_losses, read_checkpoi
 STAGES: tuple[str, ...] = ("full", "pace")  # the whole network, or encoder + PACE alone (PACE-first stage)
 PACE_STAGE_BATCH = 16  # ours: the PACE stage's batch (a dense head alone: 4x the full network's batch of 4)
 
-# The nightly recipe's training geography: the OSM extracts of the shared data (towns in six countries)
-# beside Kotka and the procedural junctions. Held out of training: Helsinki (the demo's world, so the demo
-# runs on geography the network never saw) and Moscow (the town the recipe is chosen on).
+# The nightly recipe's training geography: the OSM extracts of the shared data (towns in six countries,
+# drawn by our generator), five of them as OpenDRIVE networks (drawn by SUMO's junction model: another
+# drawing style), Kotka and the procedural junctions. Held out of training: Helsinki (the demo's world, so
+# the demo runs on geography the network never saw) and Moscow (the town the recipe is chosen on).
 NIGHTLY_WORLDS: tuple[str, ...] = (
     "osm:kotka", "osm:osm/bautzen.osm", "osm:osm/berlin-siegessaeule.osm.gz", "osm:osm/krems.osm.gz",
-    "osm:osm/monaco.osm.gz", "osm:osm/north-bayreuth.osm.gz", "osm:osm/andorra.osm.pbf", "procedural")
-NIGHTLY_WORLD_WEIGHTS: tuple[float, ...] = (0.12, 0.06, 0.08, 0.14, 0.14, 0.14, 0.12, 0.20)  # ~ by road length
+    "osm:osm/monaco.osm.gz", "osm:osm/north-bayreuth.osm.gz", "osm:osm/andorra.osm.pbf",
+    "opendrive/bautzen.xodr.gz", "opendrive/berlin-siegessaeule.xodr.gz", "opendrive/krems.xodr.gz",
+    "opendrive/monaco.xodr.gz", "opendrive/north-bayreuth.xodr.gz", "procedural")
+# ours: shares of the training frames, more for the bigger towns (0.52 OSM, 0.33 OpenDRIVE, 0.15 procedural)
+NIGHTLY_WORLD_WEIGHTS: tuple[float, ...] = (0.08, 0.04, 0.05, 0.09, 0.09, 0.09, 0.08,
+                                            0.05, 0.06, 0.07, 0.07, 0.08, 0.15)
 HELD_OUT_WORLDS: tuple[str, ...] = ("osm:helsinki", "osm:osm/moscow.osm.gz")
 
 

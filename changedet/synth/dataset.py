@@ -43,7 +43,7 @@ from models.bev import DEFAULT_GRID, BEVGrid, nearest_first, rasterize
 # as prior (upper bound); "none" = no prior at all (empty prior: zero raster, no valid instance).
 EVAL_BIASES: tuple[str, ...] = ("mixed",) + TOPOLOGY_BIASES + ("rotation", "none", "clean")
 TRAIN_WORLDS: tuple[str, ...] = ("osm:helsinki", "osm:kotka", "procedural")
-CACHE_VERSION = 1  # bump when the cached arrays change meaning
+CACHE_VERSION = 2  # bump when the cached arrays change meaning (2: OSM lane lines dashed, AV2 seams dropped)
 
 
 PRIOR_MIXES: tuple[str, ...] = ("paper", "nightly")
@@ -195,8 +195,8 @@ def procedural_worlds(cfg: DatasetConfig = DatasetConfig()) -> list[World]:
 def load_world(source: str | Path) -> World:
     """A World from anything `changedet import` reads, or osm:helsinki / osm:kotka / procedural[:k].
 
-    AV2 log folder or map archive JSON; a Lanelet2 .osm; a GeoJSON file (its own UTM frame). Raises
-    ValueError naming the source when it is not a map or holds no lanes to drive on.
+    AV2 log folder or map archive JSON; a Lanelet2 .osm; an OpenDRIVE .xodr / .xodr.gz; a GeoJSON file (its
+    own UTM frame). Raises ValueError naming the source when it is not a map or holds no lanes to drive on.
     """
     text = str(source)
     if text.startswith("procedural"):
@@ -222,6 +222,8 @@ def load_world(source: str | Path) -> World:
         w.name = text
         return w
     path = Path(text)
+    if not path.exists() and not path.is_absolute() and (shared_data_dir() / text).exists():
+        path = shared_data_dir() / text  # a map of the shared data, named relative to it (opendrive/krems.xodr.gz)
     if not path.exists():
         raise ValueError(f"{path}: no such map file or folder")
     if path.is_dir() or (path.suffix == ".json" and path.name.startswith("log_map_archive_")):
@@ -233,11 +235,18 @@ def load_world(source: str | Path) -> World:
         from mapstore.importers.lanelet2 import read_lanelet2
 
         res, name = read_lanelet2(path), f"lanelet2:{path.stem}"
+    elif path.name.lower().endswith((".xodr", ".xodr.gz")):
+        from mapstore.importers.opendrive import read_opendrive
+
+        res = read_opendrive(path)
+        name = res.source
     elif path.suffix in (".geojson", ".json"):
         world = _geojson_world(path)
         return world
     else:
-        raise ValueError(f"{path}: unknown map format (expected an AV2 log folder / map JSON, .osm or .geojson)")
+        raise ValueError(
+            f"{path}: unknown map format (expected an AV2 log folder / map JSON, .osm, .xodr[.gz] or .geojson)"
+        )
     w = World.from_import(res, name=name)
     if not w.lanes:
         raise ValueError(f"{path}: the map has no lanes to drive along")

@@ -40,6 +40,7 @@ from shapely.ops import substring
 from changedet.synth.world import World
 from mapstore.crs import Region
 from mapstore.elements import BOUNDARY, DIVIDER, PED_CROSSING, Lane, MapElement, SDRoad
+from mapstore.importers.av2 import mark_attrs
 from mapstore.importers.osm import OSMExtract, load_osm, project_line, region_for, sd_roads_from
 
 
@@ -354,7 +355,7 @@ def build_osm_world(source: str | Path, region_name: str = "osm",
                 for p_i, piece in enumerate(_pieces(g, cfg.min_piece_m)):
                     elements.append(MapElement(
                         id=f"osmw:div:{e.id}:{j}" + (f":{p_i}" if p_i else ""), cls=DIVIDER, geom=piece,
-                        attrs={"mark_type": mark, "sd_road": e.road.id, "edge": e.id, "lane_edge": j,
+                        attrs={**mark_attrs(mark), "sd_road": e.road.id, "edge": e.id, "lane_edge": j,
                                "direction_divider": direction_edge}))
     # Dividers from one offset may share an id when offset_curve split; make ids unique.
     seen: dict[str, int] = {}

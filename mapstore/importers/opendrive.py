@@ -36,7 +36,8 @@ What becomes what (MapTR classes):
   * boundary: the outer edge of the drivable surface: a border between a drivable lane and a non-drivable
     one (sidewalk, border, shoulder, restricted, parking, biking, none, ...) or the outermost border of a
     drivable lane that has nothing beyond it within its road. Such a "free" border is probed
-    ``probe_m`` outward: where another (non-junction) road's drivable lane lies there, the drivable surface
+    ``probe_m`` outward: where another (non-junction) road's drivable lane lies there and runs along it
+    (within ``parallel_deg``; a bridge or tunnel crossing over it does not count), the drivable surface
     continues and the border is a divider instead. This matters for SUMO's networks, which write each
     direction of a two-way street as its own road with right lanes only, both reference lines on the
     street's centre line; the two coincident dividers are kept once (``dedupe_m``).
@@ -49,12 +50,16 @@ What becomes what (MapTR classes):
     rectangle; lanes of type ``crosswalk`` -> the lane's area. What the SUMO files hold: no crosswalk lanes
     and no ``cornerRoad``; every crossing is an ``object type="crosswalk"`` with one ``outline`` of four
     ``cornerLocal`` corners (u +-2 m: SUMO's 4 m crossing width; v +- half the crossed road width), placed
-    at ``t = 0`` and mostly ``s = 0`` of the road it crosses (bautzen 27, berlin-siegessaeule 51). These are
-    imported as written; invalid polygons are repaired (``make_valid``) or skipped and counted.
+    at ``t = 0`` and mostly ``s = 0`` of the road it crosses (bautzen 27, berlin-siegessaeule 51), so each
+    straddles the street's centre line at the junction mouth (median 87 % / 50 % of a crossing's area lies
+    on imported drivable lanes). They are imported as written; invalid polygons are repaired
+    (``make_valid``) or skipped and counted.
 Lanes: one ``Lane`` per drivable lane per lane section, centreline in the driving direction (right-hand
 traffic: right lanes along +s, left lanes along -s; a road with ``rule="LHT"`` the other way round), width
 = mean lane width, successors from lane ``link`` records, road ``link`` records and junction
-``connection`` / ``laneLink`` records where the target is an imported lane. Ids:
+``connection`` / ``laneLink`` records where the target is an imported lane (SUMO's own geometry is kept
+as written, quirks included: a dead-end turnaround connector may loop 30 m past the road end, and a few
+centimetre-long connectors carry a reversed heading, so some linked lanes are metres apart). Ids:
 ``opendrive:<stem>:<road>:<section>:<lane>`` for lanes, ``...:<road>:<section>:e<lane>:<piece>`` for the
 border on the outer side of lane ``<lane>`` (``e0`` = the reference line), ``...:<road>:x<object id>`` for
 crossings. Malformed input (bad XML or gzip, no header, a road without planView, a non-numeric attribute,
@@ -64,13 +69,16 @@ no drivable lane at all) raises ImportFormatError naming the file and the place 
 from __future__ import annotations
 
 import gzip
+import itertools
 import math
+import re
 import xml.etree.ElementTree as ET
 import zlib
 from collections import Counter
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import IO, Iterator
+from typing import IO
 
 import numpy as np
 import shapely
@@ -114,12 +122,15 @@ class OpenDriveConfig:
     integration_step_m: float = 0.05
     # Lane types (ASAM OpenDRIVE 1.4-1.8 e_laneType, compared case-insensitively) that vehicles drive on.
     # "restricted" (no passenger cars; SUMO writes it for bus-only and service lanes) is not one of them.
+    # fmt: off
     drivable_types: tuple[str, ...] = (
-        "driving", "entry", "exit", "onramp", "offramp", "connectingramp", "bidirectional",
+        "driving", "entry", "exit", "onRamp", "offRamp", "connectingRamp", "bidirectional",
         "slipLane", "mwyEntry", "mwyExit", "bus", "taxi", "HOV",
     )
-    crosswalk_object_types: tuple[str, ...] = ("crosswalk",)  # object@type values that are pedestrian crossings
-    crosswalk_lane_types: tuple[str, ...] = ("crosswalk",)  # lane types drawn as crossings (not in SUMO output)
+    # fmt: on
+    # object@type values that are pedestrian crossings, and lane types drawn as crossings (not in SUMO output)
+    crosswalk_object_types: tuple[str, ...] = ("crosswalk",)
+    crosswalk_lane_types: tuple[str, ...] = ("crosswalk",)
     # How far beyond a free border to look for another road's drivable lane: half a narrow (2 m) lane, well
     # clear of the few centimetres by which SUMO's back-to-back reference lines differ.
     probe_m: float = 1.0
@@ -134,6 +145,8 @@ class OpenDriveConfig:
     parallel_deg: float = 30.0
     # ... its direction taken over +-tangent_m along its centreline around the probe.
     tangent_m: float = 0.5
+    # Lane surfaces are probed in chunks of this length along s (a few metres: cheap geometry tests).
+    probe_chunk_m: float = 10.0
     # Consecutive polyline points closer than this are one point.
     min_point_gap_m: float = 1e-3
     # A lane narrower than this along its whole section does not exist (OpenDRIVE draws lanes that open or
@@ -279,7 +292,9 @@ def _top_elements(path: Path) -> Iterator[ET.Element]:
                     if root is None:
                         root = el
                         if el.tag != "OpenDRIVE":
-                            raise _fail(path, "root element", f"<{el.tag}> is not <OpenDRIVE> (not an OpenDRIVE file)")
+                            raise _fail(
+                                path, "root element", f"<{el.tag}> is not <OpenDRIVE> (not an OpenDRIVE file)"
+                            )
                     depth += 1
                     continue
                 depth -= 1
@@ -288,7 +303,8 @@ def _top_elements(path: Path) -> Iterator[ET.Element]:
                     root.clear()
     except ET.ParseError as e:
         line, col = e.position
-        raise _fail(path, f"line {line} column {col}", f"malformed XML ({getattr(e, 'msg', e)}; truncated file?)") from None
+        msg = re.sub(r": line \d+, column \d+$", "", str(getattr(e, "msg", e)))  # the place is said once
+        raise _fail(path, f"line {line} column {col}", f"malformed XML ({msg}; truncated file?)") from None
     except (EOFError, zlib.error, gzip.BadGzipFile) as e:
         raise _fail(path, "gzip stream", f"corrupt or truncated gzip file ({e})") from None
 
@@ -302,21 +318,27 @@ def _region(path: Path, header: ET.Element | None, region_name: str) -> Region:
     geo = header.find("geoReference")
     text = "".join(geo.itertext()).strip() if geo is not None else ""
     if not text:
-        raise _fail(path, "header", "no geoReference: the network carries no projection (a UTM one is needed)")
+        raise _fail(
+            path, "header", "no geoReference: the network carries no projection (a UTM one is needed)"
+        )
     try:
         crs = CRS.from_user_input(text)
     except ProjCRSError as e:
         raise _fail(path, "header/geoReference", f"{text!r} is not a valid CRS ({e})") from None
     zone = crs.utm_zone
     if zone is None:
-        raise _fail(path, "header/geoReference", f"{text!r} is not a UTM projection; only UTM networks are supported")
+        raise _fail(
+            path, "header/geoReference", f"{text!r} is not a UTM projection; only UTM networks are supported"
+        )
     ox = oy = 0.0
     off = header.find("offset")
     if off is not None:
         ox = _num(path, off, "x", "header/offset", 0.0)
         oy = _num(path, off, "y", "header/offset", 0.0)
         if _num(path, off, "hdg", "header/offset", 0.0) != 0.0:
-            raise _fail(path, "header/offset", f"hdg={off.get('hdg')}: a rotated local frame is not supported")
+            raise _fail(
+                path, "header/offset", f"hdg={off.get('hdg')}: a rotated local frame is not supported"
+            )
     return Region(
         name=region_name, kind="utm", crs=utm_proj(int(zone[:-1]), zone[-1] == "N"), offset_x=ox, offset_y=oy
     )
@@ -351,7 +373,7 @@ def _eval_geom(g: _Geom, ds: np.ndarray, step: float) -> tuple[np.ndarray, np.nd
         def theta(q: np.ndarray) -> np.ndarray:
             return h + c0 * q + 0.5 * cd * q * q
 
-        n = max(int(math.ceil(g.length / step)), 1)
+        n = max(math.ceil(g.length / step), 1)
         q = np.unique(np.concatenate([np.linspace(0.0, g.length, n + 1), ds]))  # (Q,)
         a, b = q[:-1], q[1:]
         ta, tm, tb = theta(a), theta((a + b) / 2.0), theta(b)
@@ -365,7 +387,7 @@ def _eval_geom(g: _Geom, ds: np.ndarray, step: float) -> tuple[np.ndarray, np.nd
         cu, cv, p_max, scale = (0.0, 1.0, 0.0, 0.0), g.params, g.length, False
     else:
         cu, cv, p_max, scale = g.params[:4], g.params[4:], (1.0 if g.normalized else g.length), True
-    n = max(int(math.ceil(g.length / step)), 8)
+    n = max(math.ceil(g.length / step), 8)
     p = np.linspace(0.0, p_max, n + 1)  # (n+1,)
     arc = np.concatenate([[0.0], np.cumsum(np.hypot(np.diff(_poly(cu, p)), np.diff(_poly(cv, p))))])
     target = ds * (arc[-1] / g.length) if scale and arc[-1] > 0 else ds
@@ -392,7 +414,11 @@ def _parse_geometry(path: Path, el: ET.Element, where: str) -> _Geom | None:
     if kid.tag == "arc":
         return _Geom(*vals, kind="arc", params=(_num(path, kid, "curvature", where),))
     if kid.tag == "spiral":
-        return _Geom(*vals, kind="spiral", params=(_num(path, kid, "curvStart", where), _num(path, kid, "curvEnd", where)))
+        return _Geom(
+            *vals,
+            kind="spiral",
+            params=(_num(path, kid, "curvStart", where), _num(path, kid, "curvEnd", where)),
+        )
     if kid.tag == "poly3":
         return _Geom(*vals, kind="poly3", params=tuple(_num(path, kid, k, where) for k in "abcd"))
     keys = ("aU", "bU", "cU", "dU", "aV", "bV", "cV", "dV")
@@ -400,7 +426,10 @@ def _parse_geometry(path: Path, el: ET.Element, where: str) -> _Geom | None:
     if prange not in ("normalized", "arcLength"):
         raise _fail(path, where, f"paramPoly3 pRange={prange!r} (expected normalized or arcLength)")
     return _Geom(
-        *vals, kind="paramPoly3", params=tuple(_num(path, kid, k, where) for k in keys), normalized=prange == "normalized"
+        *vals,
+        kind="paramPoly3",
+        params=tuple(_num(path, kid, k, where) for k in keys),
+        normalized=prange == "normalized",
     )
 
 
@@ -410,7 +439,9 @@ def _sample_reference(
     """s (N,), points (N, 2) and headings (N,) of the reference line: every sample_step_m plus `extra` s."""
     end = geoms[-1].s + geoms[-1].length
     parts = [np.arange(g.s, g.s + g.length, cfg.sample_step_m) for g in geoms]
-    s = np.unique(np.clip(np.concatenate(parts + [np.array([g.s for g in geoms] + extra + [end])]), geoms[0].s, end))
+    s = np.unique(
+        np.clip(np.concatenate(parts + [np.array([g.s for g in geoms] + extra + [end])]), geoms[0].s, end)
+    )
     s = s[np.concatenate([[True], np.diff(s) > 1e-9])]
     xy = np.empty((len(s), 2))
     hdg = np.empty(len(s))
@@ -454,7 +485,11 @@ def _parse_lane(path: Path, el: ET.Element, where: str) -> _LaneRec:
         raise _fail(path, w, "no <width> record")
     marks = sorted(
         (
-            (_num(path, m, "sOffset", w, 0.0), (m.get("type") or UNPAINTED).strip().lower(), (m.get("color") or "standard").lower())
+            (
+                _num(path, m, "sOffset", w, 0.0),
+                (m.get("type") or UNPAINTED).strip().lower(),
+                (m.get("color") or "standard").lower(),
+            )
             for m in el.iter("roadMark")
         ),
         key=lambda m: m[0],
@@ -462,7 +497,9 @@ def _parse_lane(path: Path, el: ET.Element, where: str) -> _LaneRec:
     link = el.find("link")
     pred = [_int(path, p, "id", w) for p in link.iter("predecessor")] if link is not None else []
     succ = [_int(path, p, "id", w) for p in link.iter("successor")] if link is not None else []
-    return _LaneRec(lid, (el.get("type") or "none"), np.array(widths, dtype=np.float64).reshape(-1, 5), marks, pred, succ)
+    return _LaneRec(
+        lid, (el.get("type") or "none"), np.array(widths, dtype=np.float64).reshape(-1, 5), marks, pred, succ
+    )
 
 
 def _parse_section(path: Path, el: ET.Element, where: str) -> _SectionRec:
@@ -474,7 +511,13 @@ def _parse_section(path: Path, el: ET.Element, where: str) -> _SectionRec:
         for ln in lanes:
             if ln.lane_id * sign <= 0:
                 raise _fail(path, where, f"lane {ln.lane_id} in <{side}> has the wrong sign")
-        sides[side] = sorted(lanes, key=lambda ln: abs(ln.lane_id))
+        lanes.sort(key=lambda ln: abs(ln.lane_id))
+        if [abs(ln.lane_id) for ln in lanes] != list(range(1, len(lanes) + 1)):
+            ids = ", ".join(str(ln.lane_id) for ln in lanes)
+            raise _fail(
+                path, where, f"<{side}> lane ids {ids} are not {sign:+d}, {2 * sign:+d}, ... without gaps"
+            )
+        sides[side] = lanes
     centre = el.find("center")
     cmarks: list[tuple[float, str, str]] = []
     if centre is not None and centre.find("lane") is not None:
@@ -498,11 +541,16 @@ def _read_road(path: Path, el: ET.Element, cfg: OpenDriveConfig, raw: _Raw) -> N
     if rid in raw.roads:
         raise _fail(path, where, "road id appears twice")
     junction = (el.get("junction") or NORMAL_ROAD).strip()
-    forward_sign = 1 if (el.get("rule") or "RHT").upper() == "LHT" else -1  # the lane-id sign that drives along +s
+    # the sign of the lane ids that drive along +s: right lanes in right-hand traffic
+    forward_sign = 1 if (el.get("rule") or "RHT").upper() == "LHT" else -1
     pv = el.find("planView")
     if pv is None:
         raise _fail(path, where, "no <planView> (a road needs a reference line)")
-    geoms = [g for i, ge in enumerate(pv.iter("geometry")) if (g := _parse_geometry(path, ge, f"{where} planView geometry {i}"))]
+    geoms = [
+        g
+        for i, ge in enumerate(pv.iter("geometry"))
+        if (g := _parse_geometry(path, ge, f"{where} planView geometry {i}"))
+    ]
     if not geoms:
         raise _fail(path, where, "<planView> has no geometry of positive length")
     geoms.sort(key=lambda g: g.s)
@@ -510,12 +558,18 @@ def _read_road(path: Path, el: ET.Element, cfg: OpenDriveConfig, raw: _Raw) -> N
 
     lanes_el = el.find("lanes")
     offsets = np.array(
-        [tuple(_num(path, o, k, f"{where} laneOffset") for k in ("s", "a", "b", "c", "d")) for o in (lanes_el.iter("laneOffset") if lanes_el is not None else [])],
+        [
+            tuple(_num(path, o, k, f"{where} laneOffset") for k in ("s", "a", "b", "c", "d"))
+            for o in (lanes_el.iter("laneOffset") if lanes_el is not None else [])
+        ],
         dtype=np.float64,
     ).reshape(-1, 5)
     offsets = offsets[np.argsort(offsets[:, 0], kind="stable")]
     sections = sorted(
-        (_parse_section(path, ls, f"{where} laneSection {i}") for i, ls in enumerate(lanes_el.iter("laneSection") if lanes_el is not None else [])),
+        (
+            _parse_section(path, ls, f"{where} laneSection {i}")
+            for i, ls in enumerate(lanes_el.iter("laneSection") if lanes_el is not None else [])
+        ),
         key=lambda sec: sec.s,
     )
     extra = [sec.s for sec in sections] + list(offsets[:, 0])
@@ -534,7 +588,9 @@ def _read_road(path: Path, el: ET.Element, cfg: OpenDriveConfig, raw: _Raw) -> N
             return None
         return (r.get("elementType") or "road", r.get("elementId", ""), r.get("contactPoint") or "")
 
-    road = _Road(rid, el.get("name") or "", junction, len(sections), road_link("predecessor"), road_link("successor"))
+    road = _Road(
+        rid, el.get("name") or "", junction, len(sections), road_link("predecessor"), road_link("successor")
+    )
     raw.roads[rid] = road
     is_connector = junction != NORMAL_ROAD
     drivable = {t.lower() for t in cfg.drivable_types}
@@ -558,12 +614,9 @@ def _read_road(path: Path, el: ET.Element, cfg: OpenDriveConfig, raw: _Raw) -> N
                 borders[ln.lane_id] = t
         by_id = {ln.lane_id: ln for ln in sec.left + sec.right}
 
-        def inner(lid: int) -> np.ndarray:
-            return borders[lid - 1 if lid > 0 else lid + 1]
-
         for lid, ln in by_id.items():
             typ = ln.type.lower()
-            t_in, t_out = inner(lid), borders[lid]
+            t_in, t_out = borders[lid - 1 if lid > 0 else lid + 1], borders[lid]
             width = np.abs(t_out - t_in)
             if typ in crosswalk_lanes and width.max() > cfg.min_lane_width_m:
                 ring = np.vstack([p0 + t_in[:, None] * nn, (p0 + t_out[:, None] * nn)[::-1]])
@@ -571,7 +624,12 @@ def _read_road(path: Path, el: ET.Element, cfg: OpenDriveConfig, raw: _Raw) -> N
                 if poly is None:
                     raw.summary["crosswalk_lane_invalid"] += 1
                 else:
-                    _add_crossing(raw, f"{rid}:{k}:l{lid}", poly, {"road": rid, "section": k, "lane": lid, "rule": "crosswalk lane"})
+                    _add_crossing(
+                        raw,
+                        f"{rid}:{k}:l{lid}",
+                        poly,
+                        {"road": rid, "section": k, "lane": lid, "rule": "crosswalk lane"},
+                    )
             if typ not in drivable:
                 continue
             if width.max() <= cfg.min_lane_width_m:
@@ -584,16 +642,28 @@ def _read_road(path: Path, el: ET.Element, cfg: OpenDriveConfig, raw: _Raw) -> N
                 continue
             fwd = lid * forward_sign > 0
             road.lanes.append(
-                _LaneOut((rid, k, lid), centre if fwd else centre[::-1], float(width.mean()), fwd, ln.type, ln.pred, ln.succ)
+                _LaneOut(
+                    (rid, k, lid),
+                    centre if fwd else centre[::-1],
+                    float(width.mean()),
+                    fwd,
+                    ln.type,
+                    ln.pred,
+                    ln.succ,
+                )
             )
-            if not is_connector:
-                ring = np.vstack([p0 + t_in[:, None] * nn, (p0 + t_out[:, None] * nn)[::-1]])
-                poly = Polygon(ring)
-                if not poly.is_valid:
-                    poly = shapely.make_valid(poly)
-                raw.probe_polys.append(poly)
-                raw.probe_roads.append(rid)
-                raw.probe_lines.append(LineString(centre))
+            if not is_connector:  # the lane's surface, in short chunks (fast point-in-polygon and tangents)
+                p_in, p_out = p0 + t_in[:, None] * nn, p0 + t_out[:, None] * nn  # (n, 2) each
+                mid = (p_in + p_out) / 2.0
+                step = max(int(cfg.probe_chunk_m / cfg.sample_step_m), 1)
+                for a in range(0, len(ss) - 1, step):
+                    b = min(a + step, len(ss) - 1) + 1
+                    poly = Polygon(np.vstack([p_in[a:b], p_out[a:b][::-1]]))
+                    if not poly.is_valid:
+                        poly = shapely.make_valid(poly)
+                    raw.probe_polys.append(poly)
+                    raw.probe_roads.append(rid)
+                    raw.probe_lines.append(LineString(mid[a:b]))
         if is_connector:
             continue
         # Borders from the leftmost (+t) to the rightmost; each with the lane types on its two sides.
@@ -642,12 +712,21 @@ def _valid_polygon(poly: Polygon) -> Polygon | None:
 
 
 def _add_crossing(raw: _Raw, key: str, poly: Polygon, attrs: dict) -> None:
-    raw.crossings.append(MapElement(id=key, cls=PED_CROSSING, geom=poly, attrs={"source": "opendrive"} | attrs))
+    raw.crossings.append(
+        MapElement(id=key, cls=PED_CROSSING, geom=poly, attrs={"source": "opendrive"} | attrs)
+    )
 
 
 def _read_objects(
-    path: Path, el: ET.Element, rid: str, s: np.ndarray, xy: np.ndarray, hdg: np.ndarray, normal: np.ndarray,
-    cfg: OpenDriveConfig, raw: _Raw,
+    path: Path,
+    el: ET.Element,
+    rid: str,
+    s: np.ndarray,
+    xy: np.ndarray,
+    hdg: np.ndarray,
+    normal: np.ndarray,
+    cfg: OpenDriveConfig,
+    raw: _Raw,
 ) -> None:
     """Crosswalk objects of one road -> crossing polygons (see the module docstring)."""
     objs = el.find("objects")
@@ -680,14 +759,17 @@ def _read_objects(
                     u, v = _num(path, corner, "u", where), _num(path, corner, "v", where)
                     pts.append(base[0] + np.array([u * c - v * sn, u * sn + v * c]))
                 elif corner.tag == "cornerRoad":
-                    p, _ = at(np.array([_num(path, corner, "s", where)]), np.array([_num(path, corner, "t", where)]))
+                    p, _ = at(
+                        np.array([_num(path, corner, "s", where)]), np.array([_num(path, corner, "t", where)])
+                    )
                     pts.append(p[0])
             if pts:
                 rings.append(np.array(pts))
         if not rings:
             length, width = _num(path, ob, "length", where, 0.0), _num(path, ob, "width", where, 0.0)
             if length > 0 and width > 0:
-                uv = np.array([[-1, -1], [1, -1], [1, 1], [-1, 1]]) * np.array([length, width]) / 2.0  # (4, 2)
+                corners = np.array([[-1, -1], [1, -1], [1, 1], [-1, 1]])  # (4, 2) unit square, u then v
+                uv = corners * np.array([length, width]) / 2.0
                 rings.append(base[0] + uv @ np.array([[c, sn], [-sn, c]]))
         if not rings:
             raw.summary["crosswalk_without_shape"] += 1
@@ -707,7 +789,9 @@ def _read_junction(path: Path, el: ET.Element, raw: _Raw) -> None:
     for c in el.iter("connection"):
         where = f"junction {jid} connection {c.get('id', '?')}"
         links = [(_int(path, ll, "from", where), _int(path, ll, "to", where)) for ll in c.iter("laneLink")]
-        conns.append((c.get("incomingRoad", ""), c.get("connectingRoad", ""), c.get("contactPoint") or "start", links))
+        conns.append(
+            (c.get("incomingRoad", ""), c.get("connectingRoad", ""), c.get("contactPoint") or "start", links)
+        )
     raw.junctions.setdefault(jid, []).extend(conns)
 
 
@@ -732,7 +816,7 @@ def _runs(labels: np.ndarray) -> list[tuple[int, int]]:
     """[start, stop) index runs of equal labels (n,)."""
     cut = np.flatnonzero(labels[1:] != labels[:-1]) + 1
     bounds = np.concatenate([[0], cut, [len(labels)]])
-    return [(int(a), int(b)) for a, b in zip(bounds[:-1], bounds[1:])]
+    return [(int(a), int(b)) for a, b in itertools.pairwise(bounds)]
 
 
 def _smooth(covered: np.ndarray, s: np.ndarray, min_len: float) -> np.ndarray:
@@ -750,9 +834,9 @@ def _smooth(covered: np.ndarray, s: np.ndarray, min_len: float) -> np.ndarray:
         covered[a:b] = covered[a - 1] if a > 0 else covered[b]
 
 
-def _pieces(edge: _Edge, labels: np.ndarray) -> list[tuple[int, int, int]]:
-    """(label, first, last) point ranges of `edge`, inclusive, each run extended to the next run's first point
-    so pieces join end to end."""
+def _pieces(labels: np.ndarray) -> list[tuple[int, int, int]]:
+    """(label, first, last) point ranges of runs of equal `labels` (n,), inclusive, each run extended to the
+    next run's first point so that pieces join end to end."""
     n = len(labels)
     return [(int(labels[a]), a, min(b, n - 1)) for a, b in _runs(labels)]
 
@@ -772,7 +856,9 @@ def _divider_attrs(mark: tuple[float, str, str]) -> dict:
     return mark_attrs(mt) | {"opendrive_mark": typ, "opendrive_color": color}
 
 
-def _parallel(e: _Edge, idx: np.ndarray, lines: np.ndarray, probes: np.ndarray, cfg: OpenDriveConfig) -> np.ndarray:
+def _parallel(
+    e: _Edge, idx: np.ndarray, lines: np.ndarray, probes: np.ndarray, cfg: OpenDriveConfig
+) -> np.ndarray:
     """Whether the lane centrelines `lines` (k,) run (anti)parallel to border `e` at its points `idx` (k,):
     a road crossing over or under the border (a bridge) does not continue its drivable surface."""
     tangent = np.gradient(e.pts, axis=0)[idx]  # (k, 2)
@@ -789,7 +875,7 @@ def _parallel(e: _Edge, idx: np.ndarray, lines: np.ndarray, probes: np.ndarray, 
 def _elements(raw: _Raw, cfg: OpenDriveConfig, pre: str) -> list[MapElement]:
     """Dividers and boundaries from the collected borders (free borders probed against other roads)."""
     polys = np.array(raw.probe_polys, dtype=object)
-    shapely.prepare(polys)  # point-in-polygon on long lanes: prepared geometry, not the tree's plain predicate
+    shapely.prepare(polys)  # point-in-polygon tests on prepared geometry
     tree = shapely.STRtree(polys) if len(polys) else None
     poly_road = np.array(raw.probe_roads, dtype=object)
     lines = np.array(raw.probe_lines, dtype=object)
@@ -818,13 +904,17 @@ def _elements(raw: _Raw, cfg: OpenDriveConfig, pre: str) -> list[MapElement]:
         # per point: 0 = boundary (marks do not split it), 2 + mark index = divider (1: no mark record)
         labels = np.where(cls_label == DIVIDER, mark_i + 2, 0)
         base = f"{pre}:{e.road}:{e.section}:e{e.key}"
-        for piece, (lab, a, b) in enumerate(_pieces(e, labels)):
-            seg, seg_s = _dedupe_points(pts[a : b + 1], s[a : b + 1], cfg.min_point_gap_m)
+        for piece, (lab, a, b) in enumerate(_pieces(labels)):
+            seg, _ = _dedupe_points(pts[a : b + 1], s[a : b + 1], cfg.min_point_gap_m)
             if len(seg) < 2:
                 continue
             attrs = {
-                "source": "opendrive", "road": e.road, "section": e.section, "border": e.key,
-                "left_type": e.left_type, "right_type": e.right_type,
+                "source": "opendrive",
+                "road": e.road,
+                "section": e.section,
+                "border": e.key,
+                "left_type": e.left_type,
+                "right_type": e.right_type,
             }
             eid = f"{base}:{piece}"
             if lab == 0:
@@ -834,7 +924,9 @@ def _elements(raw: _Raw, cfg: OpenDriveConfig, pre: str) -> list[MapElement]:
             if mi < 0 or e.marks[mi][1] == UNPAINTED:
                 summary["unpainted_border"] += 1
                 continue
-            el = MapElement(id=eid, cls=DIVIDER, geom=LineString(seg), attrs=_divider_attrs(e.marks[mi]) | attrs)
+            el = MapElement(
+                id=eid, cls=DIVIDER, geom=LineString(seg), attrs=_divider_attrs(e.marks[mi]) | attrs
+            )
             (free_dividers if e.kind == "free" else out).append(el)
 
     # A street drawn as two back-to-back roads has its centre line twice: keep each stretch once.
@@ -847,13 +939,20 @@ def _elements(raw: _Raw, cfg: OpenDriveConfig, pre: str) -> list[MapElement]:
             if near:
                 cover = shapely.union_all([shapely.buffer(kept[j], cfg.dedupe_m) for j in near])
                 rest = geom.difference(cover)
-                parts = [g for g in getattr(rest, "geoms", [rest]) if isinstance(g, LineString) and g.length >= cfg.min_piece_m]
+                parts = [
+                    g
+                    for g in getattr(rest, "geoms", [rest])
+                    if isinstance(g, LineString) and g.length >= cfg.min_piece_m
+                ]
                 if not parts:
                     summary["shared_centre_line_deduplicated"] += 1
                     continue
                 for k, part in enumerate(parts):
-                    out.append(d.with_geom(part) if len(parts) == 1 else MapElement(
-                        id=f"{d.id}.{k}", cls=DIVIDER, geom=part, attrs=dict(d.attrs)))
+                    out.append(
+                        d.with_geom(part)
+                        if len(parts) == 1
+                        else MapElement(id=f"{d.id}.{k}", cls=DIVIDER, geom=part, attrs=dict(d.attrs))
+                    )
                 kept[i] = shapely.line_merge(shapely.union_all(parts)) if len(parts) > 1 else parts[0]
                 continue
             kept[i] = geom
@@ -908,10 +1007,23 @@ def _lanes(raw: _Raw, pre: str) -> list[Lane]:
                         targets += [(conn, sec, t) for f, t in links if f == lane_id]
             succ = list(dict.fromkeys(lid(t) for t in targets if t in by_key))
             attrs = {
-                "source": "opendrive", "road": rid, "section": k, "lane": lane_id, "lane_type": ln.type,
-                "junction": None if road.junction == NORMAL_ROAD else road.junction, "road_name": road.name,
+                "source": "opendrive",
+                "road": rid,
+                "section": k,
+                "lane": lane_id,
+                "lane_type": ln.type,
+                "junction": None if road.junction == NORMAL_ROAD else road.junction,
+                "road_name": road.name,
             }
-            out.append(Lane(id=lid(ln.key), centerline=LineString(ln.centre), width=ln.width, successors=succ, attrs=attrs))
+            out.append(
+                Lane(
+                    id=lid(ln.key),
+                    centerline=LineString(ln.centre),
+                    width=ln.width,
+                    successors=succ,
+                    attrs=attrs,
+                )
+            )
     return out
 
 
@@ -942,7 +1054,11 @@ def read_opendrive_with_summary(
     pre = f"opendrive:{stem}"
     lanes = _lanes(raw, pre)
     if not lanes:
-        raise _fail(path, "file", f"no drivable lanes (types {', '.join(cfg.drivable_types)}) in {len(raw.roads)} roads")
+        raise _fail(
+            path,
+            "file",
+            f"no drivable lanes (types {', '.join(cfg.drivable_types)}) in {len(raw.roads)} roads",
+        )
     elements = _elements(raw, cfg, pre)
     seen: Counter[str] = Counter()
     for c in raw.crossings:
@@ -963,7 +1079,9 @@ def read_opendrive_with_summary(
     return ImportResult(region=region, elements=elements, lanes=lanes, source=pre), summary
 
 
-def read_opendrive(path: str | Path, region_name: str | None = None, config: OpenDriveConfig | None = None) -> ImportResult:
+def read_opendrive(
+    path: str | Path, region_name: str | None = None, config: OpenDriveConfig | None = None
+) -> ImportResult:
     """Read an OpenDRIVE network (``.xodr`` or ``.xodr.gz``) into a UTM region whose origin is the file's
     header offset (see the module docstring for the frame and the class rules)."""
     return read_opendrive_with_summary(path, region_name, config)[0]
