@@ -98,8 +98,19 @@ def test_too_many_changes_says_how_many_fit(world):
 
 @pytest.mark.slow
 def test_scenarios_succeed_over_a_sweep_of_seeds_on_the_lanelet2_map(lanelet2_osm):
-    """The map with 176 elements off the lane graph (kerbs of sidewalks and squares): every seed works."""
+    """The map with 176 elements off the lane graph (kerbs of sidewalks and squares): every seed works
+    (seeds 2, 3 and 6 failed with "no lane passes near it" before changes were placed only where a lane runs)."""
     w = load_world(lanelet2_osm)
     for seed in range(12):
         sc = make_scenario(w.elements, w.lanes, REGION, 1, SimulateConfig(n_changes=4, n_drives=4, seed=seed))
         assert len(sc.records) == 4 and len(sc.plan) == 4
+
+
+@pytest.mark.slow
+def test_scenarios_succeed_over_a_sweep_of_seeds_on_an_av2_map(av2_dir):
+    """An AV2 map has few stretches long enough for a re-striping: seed 9 placed no change at all before
+    every type of the mix was tried (crossings to delete or insert are there)."""
+    w = load_world(av2_dir / "7fab2350-7eaf-3b7e-a39d-6937a4c1bede")
+    for seed in range(6, 12):
+        sc = make_scenario(w.elements, w.lanes, REGION, 1, SimulateConfig(n_changes=4, n_drives=4, seed=seed))
+        assert len(sc.records) == 4
