@@ -366,7 +366,7 @@ def test_apply_world_changes(world):
     assert set(moved) <= set().union(*[r.moved for r in recs])
     _, recs2 = C.apply_world_changes(world, 5, np.random.default_rng(7), mix=mix, min_separation_m=20.0)
     assert [r.change_type for r in recs2] == [r.change_type for r in recs]  # seeded: reproducible
-    with pytest.raises(C.ChangeNotApplicable, match="placed only"):
+    with pytest.raises(C.ChangeNotApplicable, match=r"only \d+ of \d+ world changes fit"):
         C.apply_world_changes(world, 40, np.random.default_rng(0), mix=mix, min_separation_m=60.0,
                               config=C.WorldChangeConfig(attempts_per_change=10, type_draws_per_change=2))
 

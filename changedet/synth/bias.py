@@ -171,7 +171,7 @@ def local_prior(vectors: Sequence[Vector], rng: np.random.Generator,
             elements.append(el)
             original[el.id] = (int(cls), np.asarray(pts, dtype=np.float64).copy())
     wcfg = C.WorldChangeConfig(attempts_per_change=config.attempts_per_change,
-                               type_draws_per_change=config.type_draws_per_change)
+                               type_draws_per_change=config.type_draws_per_change, restarts=0)
     records: list[C.ChangeRecord] = []
     for k in range(1 + int(rng.integers(config.max_changes)), 0, -1):  # fewer when the frame has no room
         try:

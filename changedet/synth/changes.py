@@ -761,6 +761,7 @@ class WorldChangeConfig:
     #                                  lane_reach_m of its affected area, so a planned drive passes over it (a
     #                                  pose every 4-7 m at urban speeds and 2 Hz; the planner retries the phase)
     lane_reach_m: float = DriveConfig().cover_tolerance_m  # how near the area a planned drive must pass
+    restarts: int = 4  # a greedy placement that got stuck starts again this many times (rare on a real map)
 
 
 def propose_site(elements: list[MapElement], tree: shapely.STRtree | None, rng: np.random.Generator, length: float,
@@ -820,9 +821,27 @@ def apply_world_changes(
     Each change is placed where its affected area stays at least `min_separation_m` from every
     earlier change's. With `lanes` (the lane graph drives follow), a change is only placed where a lane
     runs through it (`config.min_lane_overlap_m`, checked on the lanes as changed so far), so the fleet
-    can see it. Raises ChangeNotApplicable, saying how many fit, when the map has no room for that many.
+    can see it. Placement is greedy; when it gets stuck it starts again (`config.restarts` times, the
+    rng running on). Raises ChangeNotApplicable, saying how many fit, when the map has no room for that many.
     """
-    elements = list(world_or_elements.elements if isinstance(world_or_elements, World) else world_or_elements)
+    elements0 = list(world_or_elements.elements if isinstance(world_or_elements, World) else world_or_elements)
+    best = 0
+    for _ in range(config.restarts + 1):
+        elements, records = _place_changes(elements0, n_changes, rng, mix, min_separation_m, config, lanes)
+        if len(records) == n_changes:
+            return elements, records
+        best = max(best, len(records))
+    where = " where a lane passes" if lanes is not None else ""
+    raise ChangeNotApplicable(f"only {best} of {n_changes} world changes fit on this map (each needs a site"
+                              f"{where}, {min_separation_m:g} m from the others); ask for --changes {best} or fewer")
+
+
+def _place_changes(elements: list[MapElement], n_changes: int, rng: np.random.Generator, mix: M.ChangeMix | None,
+                   min_separation_m: float, config: WorldChangeConfig,
+                   lanes: list[Lane] | None) -> tuple[list[MapElement], list[ChangeRecord]]:
+    """One greedy placement of up to n_changes changes (see apply_world_changes): the elements and the
+    records of the changes it placed before it got stuck (all n_changes when it did not)."""
+    elements = list(elements)
     lanes_now = list(lanes) if lanes is not None else None
     lane_tree = shapely.STRtree([ln.centerline for ln in lanes_now]) if lanes_now else None
     mix = mix if mix is not None else M.default_mix()
@@ -830,7 +849,7 @@ def apply_world_changes(
     length = sizes.site_length_m + 2 * sizes.taper_m
     records: list[ChangeRecord] = []
     taken = Polygon()
-    for i in range(n_changes):
+    for _ in range(n_changes):
         placed = False
         for t in _type_order(mix, rng, config.type_draws_per_change):
             tree = shapely.STRtree([e.geom for e in elements])
@@ -879,10 +898,7 @@ def apply_world_changes(
             if placed:
                 break
         if not placed:
-            where = " where a lane passes" if lanes is not None else ""
-            raise ChangeNotApplicable(f"only {i} of {n_changes} world changes fit on this map (each needs a site"
-                                      f"{where}, {min_separation_m:g} m from the others); ask for --changes {i} "
-                                      f"or fewer")
+            break
     return elements, records
 
 
