@@ -643,6 +643,7 @@ def bench_changes_cmd(
     vectors: str = typer.Option("priormaskmap", "--vectors", help="With --frames model, the network whose vectors "
                                 "build patches: priormaskmap or pgmapnet[:PATH] (PACE stays PriorMaskMap's)."),
     random_drives: int = typer.Option(2, "--random-drives", help="Random routes per night (false-alarm control)."),
+    mix: Optional[str] = typer.Option(None, "--mix", help="Change types and weights, TYPE=WEIGHT,... (e.g. lane_addition=1,delete_crosswalk=2); default: the TbV mix."),
     keep: Optional[Path] = typer.Option(None, "--keep", help="Keep the store, logs and truth in this folder."),
     as_json: bool = typer.Option(False, "--json"),
 ) -> None:
@@ -651,13 +652,16 @@ def bench_changes_cmd(
 
     from changedet.bench_changes import ChangeBenchConfig, run_change_benchmark
     from changedet.infer import FrameSourceError
+    from changedet.synth.mix import parse_mix
 
     torch.set_num_threads(1)
     if random_drives < 0:
         fail(f"--random-drives must be >= 0, got {random_drives}")
     try:
+        bench_cfg = ChangeBenchConfig(random_drives_per_night=random_drives,
+                                      mix=parse_mix(mix) if mix is not None else None)
         res = run_change_benchmark(map_paths if len(map_paths) > 1 else map_paths[0], changes, traversals, seed,
-                                   frames, ChangeBenchConfig(random_drives_per_night=random_drives),
+                                   frames, bench_cfg,
                                    checkpoint=checkpoint, workdir=keep, vectors=vectors)
     except (ValueError, FileNotFoundError, FrameSourceError) as e:
         fail(str(e))
@@ -756,6 +760,7 @@ def simulate_cmd(db: Path = typer.Option(..., "--db", help="DuckDB store with th
                  drives: int = typer.Option(..., "--drives", help="Drive logs over all nights together."),
                  out: Path = typer.Option(..., "--out", help="Logs folder; ground truth goes beside it (<out>.gt)."),
                  seed: int = typer.Option(0, "--seed", help="Seed of the whole scenario."),
+                 mix: Optional[str] = typer.Option(None, "--mix", help="Change types and weights, TYPE=WEIGHT,... (e.g. lane_addition=1,delete_crosswalk=2); default: the TbV mix."),
                  nights: int = typer.Option(1, "--nights", help="Fleet days (one nightly run each)."),
                  night: Optional[list[int]] = typer.Option(None, "--night", help="Write only this night (repeatable); "
                                                            "the scenario is the same, so nights can be written later."),
@@ -767,6 +772,7 @@ def simulate_cmd(db: Path = typer.Option(..., "--db", help="DuckDB store with th
 
     from changedet.synth.changes import ChangeNotApplicable
     from changedet.synth.drives import DriveConfig
+    from changedet.synth.mix import parse_mix
     from changedet.synth.simulate import SimulateConfig, simulate
     from mapstore.store import MapStore, StoreError
 
@@ -774,7 +780,7 @@ def simulate_cmd(db: Path = typer.Option(..., "--db", help="DuckDB store with th
         fail(f"--duration must be > 0 seconds, got {duration}")
     try:
         cfg = SimulateConfig(n_changes=changes, n_drives=drives, nights=nights, seed=seed,
-                             drive=DriveConfig(duration_s=duration))
+                             mix=parse_mix(mix) if mix is not None else None, drive=DriveConfig(duration_s=duration))
         with MapStore.open(db, read_only=True, wait_s=wait_s) as store, \
                 Progress(disable=as_json, transient=True) as bar:
             n_logs = drives if not night else None

@@ -4,6 +4,8 @@ lane must be driven, and `simulate` must not fail for lack of a lane near a chan
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 import shapely
@@ -114,3 +116,29 @@ def test_scenarios_succeed_over_a_sweep_of_seeds_on_an_av2_map(av2_dir):
     for seed in range(6, 12):
         sc = make_scenario(w.elements, w.lanes, REGION, 1, SimulateConfig(n_changes=4, n_drives=4, seed=seed))
         assert len(sc.records) == 4
+
+
+def test_a_mix_from_the_command_line():
+    mix = M.parse_mix("lane_addition=1, delete_crosswalk=3")
+    assert mix.probabilities() == {M.LANE_ADDITION: 0.25, M.DELETE_CROSSWALK: 0.75}
+    for bad, msg in (("lane_addition=x", "not TYPE=WEIGHT"), ("teleport=1", "unknown change types"), ("", "no change")):
+        with pytest.raises(ValueError, match=msg):
+            M.parse_mix(bad)
+
+
+def test_simulate_takes_a_mix(world, tmp_path, capsys):
+    from cli_run import run_cli
+
+    from mapstore.importers import ImportResult
+    from mapstore.store import MapStore
+
+    db = tmp_path / "m.duckdb"
+    with MapStore.open(db) as st:
+        st.import_result(ImportResult(REGION, world.elements, world.lanes, source="procedural"), region=REGION.name)
+    code, out, err = run_cli(["simulate", "--db", db, "--region", REGION.name, "--changes", "1", "--drives", "2",
+                              "--mix", "lane_reduction=1", "--out", tmp_path / "logs", "--json"], capsys)
+    assert code == 0, err
+    assert [c["change_type"] for c in json.loads(out)["changes"]] == [M.LANE_REDUCTION]
+    code, _, err = run_cli(["simulate", "--db", db, "--region", REGION.name, "--changes", "1", "--drives", "2",
+                            "--mix", "teleport=1", "--out", tmp_path / "l2"], capsys)
+    assert code == 1 and "unknown change types" in err

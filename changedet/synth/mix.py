@@ -86,6 +86,23 @@ class ChangeMix:
         return str(types[int(rng.choice(len(types), p=[p[t] for t in types]))])
 
 
+def parse_mix(text: str, sizes: ChangeSizes = ChangeSizes()) -> ChangeMix:
+    """`TYPE=WEIGHT,...` (the CLI's --mix, e.g. "lane_addition=1,delete_crosswalk=2") -> a ChangeMix;
+    ValueError naming the bad item, an unknown type or a bad weight."""
+    weights: dict[str, float] = {}
+    for item in (t.strip() for t in text.split(",")):
+        if not item:
+            continue
+        name, sep, value = item.partition("=")
+        try:
+            weights[name.strip()] = float(value) if sep else 1.0
+        except ValueError:
+            raise ValueError(f"--mix: {item!r} is not TYPE=WEIGHT (weight a number)") from None
+    if not weights:
+        raise ValueError(f"--mix: no change type in {text!r}; expected TYPE=WEIGHT,... of {', '.join(CHANGE_TYPES)}")
+    return ChangeMix(weights, sizes)
+
+
 def tbv_counts(path: str | Path) -> dict[str, int]:
     """Count change events per TbV change type in a TbV annotation file; ValueError naming the file."""
     path = Path(path)

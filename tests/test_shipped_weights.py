@@ -1,0 +1,46 @@
+"""The shipped checkpoints: PriorMaskMap, its two baselines and PGMapNet load as the models they name, the
+paper's comparison runs out of the box (`changedet bench model --model hrmapnet | noprior`), and the
+weights folder stays within its 20 MB."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+from cli_run import run_cli
+
+from changedet.benchmark import WEIGHTS_DIR
+from changedet.model_zoo import load_network
+
+SHIPPED = ("priormaskmap", "hrmapnet", "noprior", "pgmapnet")
+WEIGHTS_BUDGET_BYTES = 20 * 1024 * 1024  # issue 16: the weights folder <= 20 MB in all
+
+
+@pytest.mark.parametrize("name", SHIPPED)
+def test_each_shipped_checkpoint_holds_its_model_and_its_record(name):
+    ckpt = WEIGHTS_DIR / f"{name}_tiny.pt"
+    assert ckpt.is_file(), f"{ckpt} is not shipped"
+    _, spec, meta = load_network(ckpt, expect=name)
+    assert spec.name == name
+    record = json.loads(ckpt.with_suffix(".json").read_text())
+    assert record["model"] == name and record["validation"]["frames"] > 0
+    assert ckpt.with_suffix(".loss.csv").is_file() and ckpt.with_suffix(".loss.png").is_file()
+
+
+def test_the_baselines_have_the_shipped_priormaskmaps_budget():
+    steps = {n: json.loads((WEIGHTS_DIR / f"{n}_tiny.json").read_text()) for n in ("priormaskmap", "hrmapnet",
+                                                                                  "noprior")}
+    assert steps["hrmapnet"]["total_steps"] == steps["noprior"]["total_steps"] == steps["priormaskmap"]["total_steps"]
+
+
+def test_the_weights_folder_is_within_budget():
+    assert sum(p.stat().st_size for p in WEIGHTS_DIR.iterdir() if p.is_file()) <= WEIGHTS_BUDGET_BYTES
+
+
+@pytest.mark.parametrize("name", ("hrmapnet", "noprior"))
+def test_bench_model_runs_a_baseline_out_of_the_box(name, lanelet2_osm, capsys):
+    code, out, err = run_cli(["bench", "model", "--map", lanelet2_osm, "--model", name, "--frames", "2",
+                              "--bias", "mixed", "--json"], capsys)
+    assert code == 0, err
+    res = json.loads(out)
+    assert res["model"] == name and 0.0 <= res["mAP"] <= 1.0
