@@ -58,7 +58,7 @@ def test_local_priors_change_a_few_places_not_the_whole_frame(frames):
     changed_share, n_changed = [], 0
     for i in range(0, 60, 2):
         truth = frames.frames.true_vectors(i)
-        prior, recs = local_prior(truth, rng)
+        _, recs = local_prior(truth, rng)
         if not recs:
             continue
         n_changed += 1

@@ -20,7 +20,7 @@ WEIGHTS_BUDGET_BYTES = 20 * 1024 * 1024  # issue 16: the weights folder <= 20 MB
 def test_each_shipped_checkpoint_holds_its_model_and_its_record(name):
     ckpt = WEIGHTS_DIR / f"{name}_tiny.pt"
     assert ckpt.is_file(), f"{ckpt} is not shipped"
-    _, spec, meta = load_network(ckpt, expect=name)
+    _, spec, _ = load_network(ckpt, expect=name)
     assert spec.name == name
     record = json.loads(ckpt.with_suffix(".json").read_text())
     assert record["model"] == name and record["validation"]["frames"] > 0
