@@ -553,6 +553,7 @@ def train_cmd(
                                      "(the first stage of the shipped checkpoints' recipe, docs/results.md)."),
     stage: str = typer.Option("full", "--stage", help="full: the whole network; pace: the BEV encoder and PACE "
                               "alone at a larger batch (then fine-tune the whole network from it with --init)."),
+    threads: int = typer.Option(1, "--threads", help="Torch threads (the 2 cores of a shared machine: 1)."),
     recipe: str = typer.Option("paper", "--recipe", help="paper: Syn-D-Maps bias on every prior, strict Eq. 2 labels; "
                                "nightly: mostly correct priors with local changes, more towns, tolerant PACE labels."),
     as_json: bool = typer.Option(False, "--json"),
@@ -577,10 +578,10 @@ def train_cmd(
     if recipe not in RECIPES:
         fail(f"--recipe must be one of {', '.join(RECIPES)}, got {recipe!r}")
     try:
-        run = RunConfig(train_frames=train_frames)
+        run = RunConfig(train_frames=train_frames, threads=threads)
         rec = RECIPES[recipe]
         data_cfg = dataclasses.replace(rec.data, train_segments=None) if no_segments else rec.data
-        labels = (rec.pace_tolerance_cells, rec.pace_ignore_cells)
+        labels = (rec.pace_tolerance_cells, rec.pace_ignore_cells, rec.pace_err_weight)
         meta = finish(out, run) if finish_only else run_training(config, model, out, steps, minutes, run,
                                                                  data_cfg=data_cfg, do_validate=not no_validate,
                                                                  range_name=range_name, init=init, stage=stage,

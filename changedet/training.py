@@ -67,15 +67,18 @@ class Recipe:
     data: DatasetConfig
     pace_tolerance_cells: int = 0  # models.pace.tolerant_pace_labels; 0 and 0 = the paper's Eq. 2
     pace_ignore_cells: int = 0
+    pace_err_weight: float = 1.0  # ModelConfig.pace_err_weight
 
 
 RECIPES: dict[str, Recipe] = {
     # the seed paper's: Syn-D-Maps topology bias on every prior, strict Eq. 2 labels (the shipped checkpoints)
     "paper": Recipe("paper", DatasetConfig()),
     # what the network meets at night: mostly correct priors, local changes, more towns, tolerant labels
-    # (1 cell = 0.3 m reliable, 2 more cells ignored, so a 0.9 m re-striping is still erroneous)
+    # (1 cell = 0.3 m reliable, 1 more cell ignored, so a 0.6 m shift is erroneous) and erroneous cells
+    # weighted 4x (measured: with weight 1, 2 ignore cells and half the priors clean, PACE learnt to call no
+    # cell erroneous: no changed training tile got any erroneous mass)
     "nightly": Recipe("nightly", DatasetConfig(prior_mix="nightly", train_worlds=NIGHTLY_WORLDS,
-                                               train_world_weights=NIGHTLY_WORLD_WEIGHTS), 1, 2),
+                                               train_world_weights=NIGHTLY_WORLD_WEIGHTS), 1, 1, 4.0),
 }
 
 
@@ -115,14 +118,15 @@ def run_training(config: str = "tiny", variant: str = "priormaskmap", out: Path 
                  do_validate: bool = True, progress: bool = True, range_name: str = "60x30",
                  model_cfg: AnyConfig | None = None, pg_cfg: PGInputConfig = PGInputConfig(),
                  init: Path | str | None = None, stage: str = "full",
-                 pace_labels: tuple[int, int] | None = None) -> dict:
+                 pace_labels: tuple[int, int, float] | None = None) -> dict:
     """Train (resuming if a resume file exists), save weights, validate, write the JSON; returns it.
 
     variant: a model name (changedet.model_zoo, ablations included); range_name: PGMapNet's range;
     model_cfg: a config to use instead of the named one (tests: a smaller network); init: a checkpoint
     of the same model to start from (fine-tuning: its weights, a fresh optimizer and schedule; the
     JSON records it and the total steps); stage: "full" or "pace" (encoder + PACE alone, PACE_STAGE_BATCH);
-    pace_labels: (tolerance, ignore) cells of the PACE labels, set on the network's config (a recipe's)."""
+    pace_labels: (tolerance cells, ignore cells, erroneous weight) of the PACE loss, set on the network's
+    config (a recipe's)."""
     if stage not in STAGES:
         raise ValueError(f"unknown stage {stage!r}; expected one of {', '.join(STAGES)}")
     torch.set_num_threads(run.threads)
@@ -145,7 +149,7 @@ def run_training(config: str = "tiny", variant: str = "priormaskmap", out: Path 
     pg = is_pgmapnet(model)
     if pace_labels is not None and not pg:
         model.cfg = model_cfg = dataclasses.replace(model.cfg, pace_tolerance_cells=pace_labels[0],
-                                                    pace_ignore_cells=pace_labels[1])
+                                                    pace_ignore_cells=pace_labels[1], pace_err_weight=pace_labels[2])
     if stage == "pace" and (pg or model_cfg.variant != "priormaskmap"):
         raise ValueError(f"--stage pace trains PriorMaskMap's PACE; {spec.name} has none")
     t0 = time.perf_counter()

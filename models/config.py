@@ -56,6 +56,9 @@ class ModelConfig:
     # ours: training labels with a tolerance (models.pace.tolerant_pace_labels); 0 and 0 = the paper's Eq. 2
     pace_tolerance_cells: int = 0  # a prior cell this close (0.3 m cells) to a true line is reliable
     pace_ignore_cells: int = 0  # then this many cells of ignore band before a cell counts as erroneous
+    # ours: weight of erroneous cells in the PACE loss. 1 = the paper's; a prior mix that is mostly right
+    # (the nightly recipe) makes erroneous cells rare, and PACE then learns never to call a cell erroneous
+    pace_err_weight: float = 1.0
 
     # --- DPQG (paper Eq. 4-9) ---------------------------------------------------------------
     tau_occ: float = 0.5  # ours: Eq. 6 occupancy threshold tau in C_mask = [(1 - m_empty) > tau, m_rel > m_err]

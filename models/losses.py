@@ -17,7 +17,7 @@ import torch.nn.functional as F
 
 from models.config import ModelConfig
 from models.matcher import HungarianMatcher
-from models.pace import EMPTY, IGNORE, tolerant_pace_labels
+from models.pace import EMPTY, ERRONEOUS, IGNORE, tolerant_pace_labels
 
 COS_EPS = 1e-6  # cosine similarity epsilon for zero-length edges
 
@@ -43,7 +43,8 @@ def pace_loss(pace_logits: torch.Tensor, gt_raster: torch.Tensor, prior_raster: 
     sets a tolerance) of the raster PACE saw (B, 3, H, W); normalised by the non-empty labelled cells."""
     labels = tolerant_pace_labels(gt_raster, prior_raster, cfg.pace_tolerance_cells, cfg.pace_ignore_cells)
     valid = labels != IGNORE  # (B, H, W)
-    per_cell = softmax_focal_loss(pace_logits, labels.clamp(min=0), cfg.pace_focal_gamma) * valid
+    weight = torch.where(labels == ERRONEOUS, cfg.pace_err_weight, 1.0) * valid  # (B, H, W)
+    per_cell = softmax_focal_loss(pace_logits, labels.clamp(min=0), cfg.pace_focal_gamma) * weight
     n_fg = ((labels != EMPTY) & valid).sum().clamp(min=1)
     return cfg.w_pace * per_cell.sum() / n_fg
 

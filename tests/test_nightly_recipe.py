@@ -78,7 +78,7 @@ def test_the_nightly_mix_gives_true_priors_local_changes_and_topology_biases(fra
         truth = frames.frames.true_vectors(k % len(frames))
         prior = D.make_prior(truth, "train", rng, cfg)
         same += len(prior) == len(truth) and all(np.allclose(a[1], b[1]) for a, b in zip(prior, truth))
-    assert 0.35 * n <= same <= 0.8 * n  # half clean, plus frames no change could be placed in
+    assert 0.25 * n <= same <= 0.7 * n  # 40 % clean, plus frames no change could be placed in
     paper = [D.make_prior(frames.frames.true_vectors(k), "train", rng, D.DatasetConfig()) for k in range(20)]
     assert sum(len(p) == len(frames.frames.true_vectors(k)) and all(np.allclose(a[1], b[1]) for a, b in
                zip(p, frames.frames.true_vectors(k))) for k, p in enumerate(paper)) < 10
@@ -106,8 +106,9 @@ def test_the_pace_stage_trains_encoder_and_pace_only(tmp_path, monkeypatch, data
                  warmup_steps=1, lr=0.0), do_validate=False, progress=False, model_cfg=small)
     meta = run_training("tiny", "priormaskmap", tmp_path / "p.pt", run=run,
                         train_cfg=TrainConfig(max_steps=2, batch_size=2, warmup_steps=1), do_validate=False,
-                        progress=False, init=first, stage="pace", pace_labels=(1, 2))
+                        progress=False, init=first, stage="pace", pace_labels=(1, 2, 4.0))
     assert meta["stage"] == "pace" and meta["model_config"]["pace_tolerance_cells"] == 1
+    assert meta["model_config"]["pace_err_weight"] == 4.0
     a, _, _ = load_network(first)
     b, _, _ = load_network(tmp_path / "p.pt")
     moved = {k.split(".")[0] for (k, va), vb in zip(a.state_dict().items(), b.state_dict().values())
@@ -116,3 +117,16 @@ def test_the_pace_stage_trains_encoder_and_pace_only(tmp_path, monkeypatch, data
     with pytest.raises(ValueError, match="has none"):
         run_training("tiny", "noprior", tmp_path / "n.pt", run=run, train_cfg=TrainConfig(max_steps=1, batch_size=2),
                      do_validate=False, progress=False, stage="pace")
+
+
+def test_erroneous_cells_weigh_more_when_the_config_says_so():
+    from models.config import tiny
+    from models.losses import pace_loss
+
+    gt, prior = _raster([20]), _raster([30])  # a prior line 10 cells off: erroneous cells on both lines
+    logits = torch.zeros(1, 3, 50, 50)
+    logits[0, EMPTY] = 20.0 * ((gt + prior).sum(1)[0] == 0)  # empty cells predicted empty: no loss there
+    one = pace_loss(logits, gt, prior, replace(tiny(), pace_tolerance_cells=1, pace_ignore_cells=1))
+    four = pace_loss(logits, gt, prior, replace(tiny(), pace_tolerance_cells=1, pace_ignore_cells=1,
+                                                pace_err_weight=4.0))
+    assert float(four) == pytest.approx(4.0 * float(one), rel=1e-3)

@@ -58,12 +58,13 @@ class NightlyPriorMix:
 
     Why these shares: at night ~98 % of tiles are correct and changes are local, so a network trained only
     on priors with 60 % of lane groups changed learns that a prior is usually wrong (it calls 20-23 % of a
-    correct real map erroneous). Half the frames teach "a right prior is reliable"; a third teach small
+    correct real map erroneous). 40 % of the frames teach "a right prior is reliable"; 40 % teach small
     local changes of every kind; a fifth keep the paper's large biases, so the decoder still learns to
-    correct a badly wrong prior (the mixed-bias benchmark)."""
+    correct a badly wrong prior (the mixed-bias benchmark). Measured: with half the frames clean (and PACE's
+    erroneous cells weighted as the paper's) PACE stopped calling any cell erroneous."""
 
-    clean: float = 0.5
-    local: float = 0.3
+    clean: float = 0.4
+    local: float = 0.4
     topology: float = 0.2
     local_changes: LocalChangeConfig = LocalChangeConfig()
 
