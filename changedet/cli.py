@@ -554,6 +554,7 @@ def train_cmd(
     stage: str = typer.Option("full", "--stage", help="full: the whole network; pace: the BEV encoder and PACE "
                               "alone at a larger batch (then fine-tune the whole network from it with --init)."),
     threads: int = typer.Option(1, "--threads", help="Torch threads (the 2 cores of a shared machine: 1)."),
+    device: str = typer.Option("cpu", "--device", help="cpu, or cuda when a GPU is lent (bfloat16 mixed precision)."),
     recipe: str = typer.Option("paper", "--recipe", help="paper: Syn-D-Maps bias on every prior, strict Eq. 2 labels; "
                                "nightly: mostly correct priors with local changes, more towns, tolerant PACE labels."),
     as_json: bool = typer.Option(False, "--json"),
@@ -585,7 +586,7 @@ def train_cmd(
         meta = finish(out, run) if finish_only else run_training(config, model, out, steps, minutes, run,
                                                                  data_cfg=data_cfg, do_validate=not no_validate,
                                                                  range_name=range_name, init=init, stage=stage,
-                                                                 pace_labels=labels)
+                                                                 pace_labels=labels, device=device)
     except ValueError as e:
         fail(str(e))
     if as_json:

@@ -118,7 +118,7 @@ def run_training(config: str = "tiny", variant: str = "priormaskmap", out: Path 
                  do_validate: bool = True, progress: bool = True, range_name: str = "60x30",
                  model_cfg: AnyConfig | None = None, pg_cfg: PGInputConfig = PGInputConfig(),
                  init: Path | str | None = None, stage: str = "full",
-                 pace_labels: tuple[int, int, float] | None = None) -> dict:
+                 pace_labels: tuple[int, int, float] | None = None, device: str = "cpu") -> dict:
     """Train (resuming if a resume file exists), save weights, validate, write the JSON; returns it.
 
     variant: a model name (changedet.model_zoo, ablations included); range_name: PGMapNet's range;
@@ -126,7 +126,7 @@ def run_training(config: str = "tiny", variant: str = "priormaskmap", out: Path 
     of the same model to start from (fine-tuning: its weights, a fresh optimizer and schedule; the
     JSON records it and the total steps); stage: "full" or "pace" (encoder + PACE alone, PACE_STAGE_BATCH);
     pace_labels: (tolerance cells, ignore cells, erroneous weight) of the PACE loss, set on the network's
-    config (a recipe's)."""
+    config (a recipe's); device: "cpu" or "cuda" (mixed precision), for a run that makes its own TrainConfig."""
     if stage not in STAGES:
         raise ValueError(f"unknown stage {stage!r}; expected one of {', '.join(STAGES)}")
     torch.set_num_threads(run.threads)
@@ -136,7 +136,7 @@ def run_training(config: str = "tiny", variant: str = "priormaskmap", out: Path 
     if train_cfg is None:
         if steps is None and minutes is None:
             raise ValueError("give --steps or --minutes (or both)")
-        train_cfg = TrainConfig(max_steps=steps, max_minutes=minutes,
+        train_cfg = TrainConfig(max_steps=steps, max_minutes=minutes, device=device,
                                 batch_size=PACE_STAGE_BATCH if stage == "pace" else TrainConfig.batch_size)
     spec = spec_of(model_cfg) if model_cfg is not None else parse_model(variant, config, range_name)
     model_cfg = spec.cfg

@@ -54,12 +54,28 @@ class TrainConfig:
     checkpoint_every: int = 100  # steps between resume checkpoints
     log_every: int = 1  # steps between CSV rows
     seed: int = 0
+    device: str = "cpu"  # "cpu" (the default, what this project trains on) or "cuda" when a GPU is lent
+    amp: bool = True  # on CUDA: bfloat16 autocast (mixed precision); ignored on the CPU
 
     def __post_init__(self) -> None:
         if self.max_steps is None and self.max_minutes is None:
             raise ValueError("TrainConfig needs max_steps or max_minutes")
         if self.max_steps is not None and self.max_steps < 1:
             raise ValueError(f"TrainConfig.max_steps must be >= 1, got {self.max_steps}")
+        if self.device not in ("cpu", "cuda"):
+            raise ValueError(f"TrainConfig.device must be cpu or cuda, got {self.device!r}")
+        if self.device == "cuda" and not torch.cuda.is_available():
+            raise ValueError("TrainConfig.device is cuda but no CUDA device is available (train on the cpu)")
+
+
+def to_device(batch: dict, device: str) -> dict:
+    """A collated batch (tensors and the ragged "gt" list of dicts of tensors) on `device`."""
+    if device == "cpu":
+        return batch
+    out = {k: (v.to(device, non_blocking=True) if torch.is_tensor(v) else v) for k, v in batch.items() if k != "gt"}
+    if "gt" in batch:
+        out["gt"] = [{k: v.to(device, non_blocking=True) for k, v in g.items()} for g in batch["gt"]]
+    return out
 
 
 @dataclass
@@ -208,15 +224,16 @@ def train(
 
     resume_path, log_csv = Path(resume_path), Path(log_csv)
     loss_fn = loss_fn or (lambda out, batch: compute_losses(out, batch, model.cfg))
+    model.to(cfg.device)  # before the optimizer, so its state lives on the device too
     opt = torch.optim.AdamW(param_groups(model, cfg), lr=cfg.lr, betas=cfg.betas, weight_decay=cfg.weight_decay)
     step, elapsed, horizon = 0, 0.0, cfg.max_steps
     if resume_path.is_file():
-        ck = torch.load(resume_path, map_location="cpu", weights_only=False)
+        ck = torch.load(resume_path, map_location=cfg.device, weights_only=False)
         _check_resume_matches(resume_path, ck, model, cfg)
         model.load_state_dict(ck["model"])
         opt.load_state_dict(ck["optimizer"])
         step, elapsed, horizon = ck["step"], ck["elapsed_s"], ck["horizon"]
-        torch.set_rng_state(ck["torch_rng"])
+        torch.set_rng_state(ck["torch_rng"].cpu())
     else:
         torch.manual_seed(cfg.seed)
         log_csv.parent.mkdir(parents=True, exist_ok=True)
@@ -238,13 +255,14 @@ def train(
     calib_from = (step, elapsed)
     try:
         while (cfg.max_steps is None or step < cfg.max_steps) and elapsed < budget_s:
-            batch = next(it)
+            batch = to_device(next(it), cfg.device)
             by_time = cfg.max_steps is None
             f = lr_factor(step, horizon or cfg.calib_steps * 1000, cfg, elapsed / budget_s if by_time else None)
             for g in opt.param_groups:
                 g["lr"] = cfg.lr * g["lr_mult"] * f
-            out = model(batch)
-            losses = loss_fn(out, batch)
+            with torch.autocast("cuda", dtype=torch.bfloat16, enabled=cfg.device == "cuda" and cfg.amp):
+                out = model(batch)
+                losses = loss_fn(out, batch)
             opt.zero_grad(set_to_none=True)
             losses["total"].backward()
             gnorm = torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
@@ -281,6 +299,7 @@ def train(
         bar.close()
         if fh is not None:
             fh.close()
+    model.to("cpu")  # the shipped weights and evaluation live on the CPU
     window = history[-50:]
     last = sum(r["total"] for r in window) / len(window) if window else float("nan")
     return TrainResult(steps=step, horizon=horizon or step, elapsed_s=elapsed, last_loss=last, history=history)

@@ -114,3 +114,12 @@ def test_checkpoint_loads_and_predicts_the_same(tmp_path):
         load_weights(tmp_path / "bad.pt")
     with pytest.raises(ValueError, match="no such checkpoint"):
         load_weights(tmp_path / "missing.pt")
+
+
+def test_cuda_is_refused_with_a_clear_error_where_there_is_none():
+    if torch.cuda.is_available():
+        pytest.skip("this machine has a CUDA device")
+    with pytest.raises(ValueError, match="no CUDA device"):
+        TrainConfig(max_steps=1, device="cuda")
+    with pytest.raises(ValueError, match="cpu or cuda"):
+        TrainConfig(max_steps=1, device="tpu")
