@@ -71,6 +71,28 @@ def _element_vector(el: MapElement, n_points: int) -> Vector:
     return el.cls, (xy.copy() if len(xy) == n_points else resample_polyline(xy, n_points))
 
 
+def _as_elements(vectors: Sequence[Vector]) -> tuple[list[MapElement], list[Vector], dict[str, Vector]]:
+    """Vectors -> (elements "v<index>" the operators can change, the vectors that make no element (kept as
+    they are), and each element's original vector)."""
+    elements, passthrough, original = [], [], {}
+    for i, (cls, pts) in enumerate(vectors):
+        el = _vector_element(i, int(cls), pts)
+        if el is None:
+            passthrough.append((int(cls), np.asarray(pts, dtype=np.float64).copy()))
+        else:
+            elements.append(el)
+            original[el.id] = (int(cls), np.asarray(pts, dtype=np.float64).copy())
+    return elements, passthrough, original
+
+
+def _as_vectors(elements: list[MapElement], records: list[C.ChangeRecord], original: dict[str, Vector],
+                n_points: int) -> list[Vector]:
+    """Elements after the changes -> vectors: an unchanged element gives back its original points exactly."""
+    changed = set().union(*[r.changed_ids for r in records]) if records else set()
+    return [original[e.id] if e.id in original and e.id not in changed else _element_vector(e, n_points)
+            for e in elements]
+
+
 def _stochastic_round(x: float, rng: np.random.Generator) -> int:
     return int(math.floor(x + rng.random()))
 
@@ -88,14 +110,7 @@ def biased_prior(
     if not 0.0 <= ratio <= 1.0:
         raise ValueError(f"bias ratio must be in [0, 1], got {ratio}")
     n_points = int(np.asarray(vectors[0][1]).shape[0]) if len(vectors) else NUM_POINTS
-    elements, passthrough, original = [], [], {}
-    for i, (cls, pts) in enumerate(vectors):
-        el = _vector_element(i, int(cls), pts)
-        if el is None:
-            passthrough.append((int(cls), np.asarray(pts, dtype=np.float64).copy()))
-        else:
-            elements.append(el)
-            original[el.id] = (int(cls), np.asarray(pts, dtype=np.float64).copy())
+    elements, passthrough, original = _as_elements(vectors)
     if bias_type == "random":
         bias_type = TOPOLOGY_BIASES[int(rng.integers(len(TOPOLOGY_BIASES)))]
     records: list[C.ChangeRecord] = []
@@ -128,10 +143,7 @@ def biased_prior(
                 records.append(rec)
     except C.ChangeNotApplicable:
         pass  # a frame the bias cannot apply to (e.g. too few points to rotate): the prior stays true
-    changed = set().union(*[r.changed_ids for r in records]) if records else set()
-    out = [original[e.id] if e.id in original and e.id not in changed else _element_vector(e, n_points)
-           for e in elements]
-    return out + passthrough, records
+    return _as_vectors(elements, records, original, n_points) + passthrough, records
 
 
 @dataclass(frozen=True)
@@ -162,14 +174,7 @@ def local_prior(vectors: Sequence[Vector], rng: np.random.Generator,
     """The prior of one frame with 1..max_changes local world changes (ids "v<index>"); the vectors as they
     are when the frame has no site for any (a short or empty street)."""
     n_points = int(np.asarray(vectors[0][1]).shape[0]) if len(vectors) else NUM_POINTS
-    elements, passthrough, original = [], [], {}
-    for i, (cls, pts) in enumerate(vectors):
-        el = _vector_element(i, int(cls), pts)
-        if el is None:
-            passthrough.append((int(cls), np.asarray(pts, dtype=np.float64).copy()))
-        else:
-            elements.append(el)
-            original[el.id] = (int(cls), np.asarray(pts, dtype=np.float64).copy())
+    elements, passthrough, original = _as_elements(vectors)
     wcfg = C.WorldChangeConfig(attempts_per_change=config.attempts_per_change,
                                type_draws_per_change=config.type_draws_per_change, restarts=0)
     records: list[C.ChangeRecord] = []
@@ -179,10 +184,7 @@ def local_prior(vectors: Sequence[Vector], rng: np.random.Generator,
             break
         except C.ChangeNotApplicable:
             continue
-    changed = set().union(*[r.changed_ids for r in records]) if records else set()
-    out = [original[e.id] if e.id in original and e.id not in changed else _element_vector(e, n_points)
-           for e in elements]
-    return out + passthrough, records
+    return _as_vectors(elements, records, original, n_points) + passthrough, records
 
 
 __all__ = ["BIAS_TYPES", "TOPOLOGY_BIASES", "BiasConfig", "LocalChangeConfig", "Vector", "biased_prior", "local_prior"]
