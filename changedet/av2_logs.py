@@ -32,7 +32,7 @@ import pyarrow as pa
 import sql as sql_files
 from changedet.logs import LogError, LogMeta, Poses, check_log_id, write_log
 from changedet.synth.av2_lidar import GroundRaster, av2_frame, sweep_timestamps
-from changedet.synth.drives import NS_PER_S, DriveConfig, quat_to_yaw, read_av2_pose_table
+from changedet.synth.drives import NS_PER_S, DriveConfig, pose_table_at, read_av2_pose_table
 from mapstore.crs import AV2_CITY_ORIGINS, Region, av2_city_region
 from mapstore.importers.av2 import parse_archive_name
 from models.bev import DEFAULT_GRID
@@ -128,11 +128,8 @@ def poses_at(table: dict[str, np.ndarray], timestamps_ns: list[int], max_gap_ms:
         raise AV2LogError(f"{where / 'sensors' / 'lidar' / f'{int(q[i])}.feather'}: no ego pose within "
                           f"{max_gap_ms:g} ms of the sweep (nearest {gap_ns[i] / 1e6:.0f} ms away; poses cover "
                           f"{int(ts[0])}..{int(ts[-1])} ns)")
-    rel, q_rel = (ts - ts[0]).astype(np.float64), (q - ts[0]).astype(np.float64)
-    yaw = np.unwrap(quat_to_yaw(table["qw"], table["qx"], table["qy"], table["qz"]))
-    x = np.interp(q_rel, rel, table["tx_m"])
-    y = np.interp(q_rel, rel, table["ty_m"])
-    return x, y, np.angle(np.exp(1j * np.interp(q_rel, rel, yaw)))
+    p = pose_table_at(table, q)
+    return p.x, p.y, p.yaw
 
 
 def to_region(city: str, region: Region, x: np.ndarray, y: np.ndarray,
@@ -199,7 +196,7 @@ def convert_av2_log(log_dir: Path | str, region: Region, extent: tuple[float, fl
     for i, ts in enumerate(kept):
         path = log_dir / "sensors" / "lidar" / f"{ts}.feather"
         try:
-            frames[i] = av2_frame(log_dir, ts, ground=ground).frame
+            frames[i] = av2_frame(log_dir, ts, ground=ground, poses=table).frame
         except (OSError, pa.ArrowException) as e:  # before ValueError: pyarrow's ArrowInvalid is one
             raise AV2LogError(f"{path}: not a readable feather file ({e})") from None
         except ValueError as e:

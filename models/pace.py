@@ -33,14 +33,7 @@ OCC_THRESHOLD = 0.5  # a raster cell counts as occupied above this (rasters are 
 
 def pace_labels(gt_raster: torch.Tensor, prior_raster: torch.Tensor) -> torch.Tensor:
     """Eq. 2. gt_raster, prior_raster (B, C, H, W) -> (B, H, W) long in {RELIABLE, ERRONEOUS, EMPTY}."""
-    if gt_raster.shape != prior_raster.shape:
-        raise ValueError(f"pace_labels: GT raster {tuple(gt_raster.shape)} != prior raster {tuple(prior_raster.shape)}")
-    occ_gt = (gt_raster > OCC_THRESHOLD).any(dim=1)  # (B, H, W)
-    occ_p = (prior_raster > OCC_THRESHOLD).any(dim=1)  # (B, H, W)
-    labels = torch.full(occ_gt.shape, EMPTY, dtype=torch.long, device=gt_raster.device)
-    labels[occ_gt & occ_p] = RELIABLE
-    labels[occ_gt ^ occ_p] = ERRONEOUS
-    return labels
+    return tolerant_pace_labels(gt_raster, prior_raster, 0, 0)
 
 
 def _near(occ: torch.Tensor, cells: int) -> torch.Tensor:
@@ -57,11 +50,10 @@ def tolerant_pace_labels(gt_raster: torch.Tensor, prior_raster: torch.Tensor, to
     A prior cell within `tolerance_cells` of a true line (and a true-line cell within it of the prior) is
     reliable; one more than tolerance + `ignore_cells` away is erroneous; in between it is IGNORE, so a
     label never rewards hitting one exact 0.3 m cell. Unoccupied cells are empty. With both 0 this is
-    Eq. 2 exactly (`pace_labels`); evaluation always reports the strict Eq. 2 IoU."""
+    Eq. 2 exactly (`pace_labels`: both lines' cells reliable where they meet, erroneous where only one
+    has a line); evaluation always reports the strict Eq. 2 IoU."""
     if tolerance_cells < 0 or ignore_cells < 0:
         raise ValueError(f"tolerant_pace_labels: cells must be >= 0, got {tolerance_cells}, {ignore_cells}")
-    if tolerance_cells == 0 and ignore_cells == 0:
-        return pace_labels(gt_raster, prior_raster)
     if gt_raster.shape != prior_raster.shape:
         raise ValueError(f"pace_labels: GT raster {tuple(gt_raster.shape)} != prior raster {tuple(prior_raster.shape)}")
     occ_gt = (gt_raster > OCC_THRESHOLD).any(dim=1)  # (B, H, W)

@@ -77,12 +77,14 @@ def _quat_to_matrix(qw: float, qx: float, qy: float, qz: float) -> np.ndarray:
     ])
 
 
-def ego_pose_at(log_dir: Path | str, timestamp_ns: int) -> tuple[np.ndarray, np.ndarray]:
+def ego_pose_at(log_dir: Path | str, timestamp_ns: int,
+                table: dict[str, np.ndarray] | None = None) -> tuple[np.ndarray, np.ndarray]:
     """city_SE3_egovehicle at a timestamp: (3, 3) rotation and (3,) translation (city = R @ ego + t).
 
     The exact row when the table has the timestamp, else the nearest row in time (poses run at ~20 Hz+).
+    table: the log's `read_av2_pose_table`, when the caller has read it already (else it is read here).
     """
-    c = read_av2_pose_table(log_dir)
+    c = table if table is not None else read_av2_pose_table(log_dir)
     ts = c["timestamp_ns"]
     k = int(np.argmin(np.abs(ts.astype(np.int64) - int(timestamp_ns))))
     rot = _quat_to_matrix(c["qw"][k], c["qx"][k], c["qy"][k], c["qz"][k])
@@ -195,10 +197,12 @@ class AV2Frame:
 
 
 def av2_frame(log_dir: Path | str, timestamp_ns: int, cfg: AV2BEVConfig = AV2BEVConfig(),
-              grid: BEVGrid = DEFAULT_GRID, ground: GroundRaster | None = None) -> AV2Frame:
-    """One real sweep of an AV2 log as a BEV frame, with its city-frame pose."""
+              grid: BEVGrid = DEFAULT_GRID, ground: GroundRaster | None = None,
+              poses: dict[str, np.ndarray] | None = None) -> AV2Frame:
+    """One real sweep of an AV2 log as a BEV frame, with its city-frame pose (ground, poses: the log's
+    raster and pose table when the caller holds them, so a log's sweeps read them once)."""
     pts = read_sweep(log_dir, timestamp_ns)
-    rot, t = ego_pose_at(log_dir, timestamp_ns)
+    rot, t = ego_pose_at(log_dir, timestamp_ns, poses)
     g = ground if ground is not None else GroundRaster.from_log(log_dir)
     hag = height_above_ground(pts, rot, t, g, cfg, grid)
     return AV2Frame(frame=points_to_bev(pts, hag, cfg, grid), pose=pose_xy_yaw(rot, t),

@@ -800,9 +800,7 @@ def _type_order(mix: M.ChangeMix, rng: np.random.Generator, draws: int):
         yield t
     rest = {t: w for t, w in mix.probabilities().items() if t not in tried}
     while rest:
-        types = sorted(rest)
-        p = np.array([rest[t] for t in types])
-        t = types[int(rng.choice(len(types), p=p / p.sum()))]
+        t = M.ChangeMix(rest, mix.sizes).sample(rng)
         del rest[t]
         yield t
 

@@ -331,15 +331,20 @@ def read_av2_pose_table(log_dir: Path | str) -> dict[str, np.ndarray]:
     return {c: v[keep] for c, v in cols.items()}
 
 
+def pose_table_at(table: dict[str, np.ndarray], timestamps_ns: np.ndarray) -> Poses:
+    """The poses of a `read_av2_pose_table` table at (F,) timestamps: x, y linear between rows, yaw
+    through the unwrapped angle (no jump at +-pi); city frame."""
+    ts = table["timestamp_ns"].astype(np.int64)
+    q = np.asarray(timestamps_ns, dtype=np.int64)
+    yaw = np.unwrap(quat_to_yaw(table["qw"], table["qx"], table["qy"], table["qz"]))
+    rel, q_rel = (ts - ts[0]).astype(np.float64), (q - ts[0]).astype(np.float64)
+    x = np.interp(q_rel, rel, table["tx_m"])
+    y = np.interp(q_rel, rel, table["ty_m"])
+    return Poses(q, x, y, np.angle(np.exp(1j * np.interp(q_rel, rel, yaw))))
+
+
 def av2_poses(log_dir: Path | str, rate_hz: float = 2.0) -> Poses:
     """The real ego poses of an AV2 log in its city frame, resampled to ``rate_hz`` (linear x, y, unwrapped yaw)."""
     c = read_av2_pose_table(log_dir)
     ts = c["timestamp_ns"].astype(np.int64)
-    yaw = np.unwrap(quat_to_yaw(c["qw"], c["qx"], c["qy"], c["qz"]))
-    step = round(NS_PER_S / rate_hz)
-    out_ts = np.arange(ts[0], ts[-1] + 1, step, dtype=np.int64)
-    rel, out_rel = (ts - ts[0]).astype(np.float64), (out_ts - ts[0]).astype(np.float64)
-    x = np.interp(out_rel, rel, c["tx_m"])
-    y = np.interp(out_rel, rel, c["ty_m"])
-    yw = np.angle(np.exp(1j * np.interp(out_rel, rel, yaw)))
-    return Poses(out_ts, x, y, yw)
+    return pose_table_at(c, np.arange(ts[0], ts[-1] + 1, round(NS_PER_S / rate_hz), dtype=np.int64))

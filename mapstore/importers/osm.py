@@ -277,8 +277,9 @@ def _read_xml(path: Path, gz: bool = False) -> OSMExtract:
     kept: list[tuple[int, dict[str, str], np.ndarray, bool]] = []  # (way id, tags, (M,) refs, drivable)
     root: ET.Element | None = None
     depth = 0
+    src = gzip.open(path, "rb") if gz else path  # a gzip stream is closed below, whatever happens
     try:
-        for event, el in ET.iterparse(gzip.open(path, "rb") if gz else path, events=("start", "end")):
+        for event, el in ET.iterparse(src, events=("start", "end")):
             if event == "start":
                 if root is None:
                     root = el
@@ -318,6 +319,9 @@ def _read_xml(path: Path, gz: bool = False) -> OSMExtract:
         raise ImportFormatError(f"{path}: not well-formed OSM XML ({e})") from None
     except (OSError, EOFError, zlib.error) as e:  # a truncated or corrupt gzip stream
         raise ImportFormatError(f"{path}: not a readable gzipped OSM XML file ({type(e).__name__}: {e})") from None
+    finally:
+        if gz:
+            src.close()
     # views on the arrays' buffers, no copies
     ids = np.frombuffer(node_id, dtype=np.int64) if len(node_id) else np.zeros(0, np.int64)  # (N,)
     lonlat = (np.frombuffer(node_lonlat, dtype=np.float64) if len(node_lonlat) else np.zeros(0)).reshape(-1, 2)
