@@ -67,6 +67,28 @@ class InferConfig:
     num_points: int = NUM_POINTS  # points per prior vector fed to the network (20)
     torch_threads: int | None = None  # intra-op threads for torch; None leaves torch's default
     region_margin_m: float = 500.0  # a pose farther than this outside the prior map's bbox is a bad log
+    coverage_gap_cells: int = 1  # a cell between lidar returns up to 2 x this many cells apart counts as observed
+    #                              (`sensor_coverage`): the network reads the neighbourhood, not the one 0.3 m cell
+
+
+def sensor_coverage(observed: np.ndarray, gap_cells: int) -> np.ndarray:
+    """(H, W) bool cells a lidar point fell in -> (H, W) bool cells the sensor covered.
+
+    A sweep's returns thin out with range into rings and stripes with empty 0.3 m cells between them
+    (about half the grid of a simulated or real sweep has a point). PACE judges a cell from its
+    neighbourhood, so a cell whose gap to the next returns is at most `gap_cells` wide on each side is
+    covered (a morphological closing with a (2g+1)^2 square); larger holes (the shadow behind a vehicle,
+    beyond the last ring) stay unobserved. 0 returns the mask as it is."""
+    if gap_cells < 0:
+        raise ValueError(f"sensor_coverage: gap_cells must be >= 0, got {gap_cells}")
+    observed = np.asarray(observed, dtype=bool)
+    if gap_cells == 0:
+        return observed
+    from scipy import ndimage
+
+    square = np.ones((2 * gap_cells + 1, 2 * gap_cells + 1), dtype=bool)
+    grown = ndimage.binary_dilation(observed, structure=square)
+    return ndimage.binary_erosion(grown, structure=square, border_value=1) | observed  # the frame edge erodes nothing
 
 
 class FrameSource(Protocol):
@@ -289,7 +311,8 @@ class ModelFrameSource:
             for j, i in enumerate(idx):
                 out.append(FrameOutputs(
                     pose=poses[j], pace_probs=np.ascontiguousarray(probs[j], dtype=np.float32),
-                    observed=log.observed_mask(i), prior_occupied=priors[j]["prior_raster"].any(axis=0),
+                    observed=sensor_coverage(log.observed_mask(i), cfg.coverage_gap_cells),
+                    prior_occupied=priors[j]["prior_raster"].any(axis=0),
                     beta=beta[j].astype(np.float32),
                     vectors=[FrameVector(cls=c, pts=p, score=s) for c, p, s in dets[j]],
                     timestamp_ns=int(log.poses.timestamp_ns[i])))

@@ -35,7 +35,7 @@ from changedet.model_zoo import (
     spec_of,
 )
 from changedet.paths import project_data_dir
-from changedet.synth.dataset import DatasetConfig, build_split, validation_maps
+from changedet.synth.dataset import DatasetConfig, NightlyPriorMix, build_split, validation_maps
 from changedet.synth.pg_inputs import PGInputConfig, build_pg_split
 from models.losses import pace_stage_losses
 from models.priormaskmap import PACEStage
@@ -77,8 +77,12 @@ RECIPES: dict[str, Recipe] = {
     # (1 cell = 0.3 m reliable, 1 more cell ignored, so a 0.6 m shift is erroneous) and erroneous cells
     # weighted 4x (measured: with weight 1, 2 ignore cells and half the priors clean, PACE learnt to call no
     # cell erroneous: no changed training tile got any erroneous mass)
+    # Local changes are made to the world the sensor sees (world_side 1): made to the prior, they leave a
+    # kink in it that PACE learnt to spot instead of reading the sensor (it then found 94 % of prior-side
+    # re-stripings on held-out frames and none of a scenario's, where the prior is a clean old map)
     "nightly": Recipe("nightly", DatasetConfig(prior_mix="nightly", train_worlds=NIGHTLY_WORLDS,
-                                               train_world_weights=NIGHTLY_WORLD_WEIGHTS), 1, 1, 4.0),
+                                               train_world_weights=NIGHTLY_WORLD_WEIGHTS,
+                                               nightly=NightlyPriorMix(world_side=1.0)), 1, 1, 4.0),
 }
 
 

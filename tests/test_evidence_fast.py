@@ -201,3 +201,17 @@ def test_ingest_pregrouping_matches_a_dict_reference():
         assert table["mean_err"][i] == pytest.approx(want[2], abs=1e-12)
         assert table["mean_empty"][i] == pytest.approx(want[3], abs=1e-12)
         assert table["last_seen"][i] == want[4]
+
+
+def test_sensor_coverage_fills_the_gaps_between_lidar_rings_not_the_shadows():
+    from changedet.infer import sensor_coverage
+
+    hits = np.zeros((60, 40), dtype=bool)
+    hits[::2, :] = True  # a return on every other row, as far rings thin out
+    hits[20:40, 10:30] = False  # a 20 x 20 cell shadow behind a vehicle
+    cov = sensor_coverage(hits, 1)
+    assert cov[1:19].all()  # a one-cell gap between returns is covered
+    assert not cov[24:36, 14:26].any()  # the shadow stays unobserved
+    assert (cov >= hits).all() and np.array_equal(sensor_coverage(hits, 0), hits)
+    with pytest.raises(ValueError):
+        sensor_coverage(hits, -1)

@@ -130,3 +130,46 @@ def test_erroneous_cells_weigh_more_when_the_config_says_so():
     four = pace_loss(logits, gt, prior, replace(tiny(), pace_tolerance_cells=1, pace_ignore_cells=1,
                                                 pace_err_weight=4.0))
     assert float(four) == pytest.approx(4.0 * float(one), rel=1e-3)
+
+
+def test_world_side_local_changes_repaint_the_sensor_and_keep_the_old_map_as_prior(frames):
+    """At night the road changed and the map is old: the change is in what the sensor sees, the prior is clean."""
+    cfg = D.DatasetConfig(prior_mix="nightly", nightly=D.NightlyPriorMix(world_side=1.0))
+    fs = D.FrameSet(frames.frames, "train", 0, cfg)
+    seen = 0
+    for i in range(40):
+        prior, truth, sensor = D.draw_inputs(fs.frames, i, "train", fs._rng(i, 0), cfg)
+        if truth is None:
+            continue
+        seen += 1
+        own = fs.frames.true_vectors(i)
+        assert len(prior) == len(own) and all(np.array_equal(p, q) for (_, p), (_, q) in zip(prior, own))
+        assert sensor.shape == fs.frames.sensor[i].shape
+        s = fs.sample(i)  # the same draw: labels compare the changed world with the old map
+        assert np.array_equal(s["sensor"], sensor.astype(np.float32))
+        lab = tolerant_pace_labels(torch.from_numpy(s["gt_raster"])[None], torch.from_numpy(s["prior_raster"])[None],
+                                   1, 1)
+        assert int((lab == ERRONEOUS).sum()) > 0, i
+    assert seen >= 8  # 40 % of draws are local, a few frames have no site
+    plain = D.FrameSet(frames.frames, "train", 0, D.DatasetConfig(prior_mix="nightly"))
+    assert all(D.draw_inputs(plain.frames, i, "train", plain._rng(i, 0), plain.cfg)[1] is None for i in range(40))
+
+
+def test_local_world_keeps_each_lines_dash_pattern():
+    from changedet.synth.bias import local_world
+
+    xs = np.linspace(-30, 30, 20)
+    lines = [(0, np.stack([xs, np.full(20, y)], 1)) for y in (-5.25, -1.75, 1.75, 5.25)]
+    lines += [(2, np.stack([xs, np.full(20, y)], 1)) for y in (-7.0, 7.0)]
+    dashed = [False, True, True, False, False, False]
+    for seed in range(6):
+        world, flags, records = local_world(lines, dashed, np.random.default_rng(seed))
+        assert len(flags) == len(world)
+        for (c, p), f in zip(world, flags):
+            if c == 2:
+                assert not f
+            elif any(np.allclose(p, q) for _, q in lines[:4]):  # an unchanged line: its own flag
+                k = next(k for k, (_, q) in enumerate(lines[:4]) if np.allclose(p, q))
+                assert f == dashed[k]
+    with pytest.raises(ValueError, match="dashed flags"):
+        local_world(lines, dashed[:2], np.random.default_rng(0))

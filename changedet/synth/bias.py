@@ -169,10 +169,10 @@ class LocalChangeConfig:
         return M.ChangeMix(dict(self.weights), M.ChangeSizes(site_length_m=self.site_length_m, taper_m=self.taper_m))
 
 
-def local_prior(vectors: Sequence[Vector], rng: np.random.Generator,
-                config: LocalChangeConfig = LocalChangeConfig()) -> tuple[list[Vector], list[C.ChangeRecord]]:
-    """The prior of one frame with 1..max_changes local world changes (ids "v<index>"); the vectors as they
-    are when the frame has no site for any (a short or empty street)."""
+def _local_changes(vectors: Sequence[Vector], rng: np.random.Generator, config: LocalChangeConfig
+                   ) -> tuple[list[MapElement], list[Vector], dict[str, Vector], list[C.ChangeRecord], int]:
+    """1..max_changes local world changes of one frame's vectors: (elements after them, passthrough vectors,
+    original vectors by element id, records, points per vector)."""
     n_points = int(np.asarray(vectors[0][1]).shape[0]) if len(vectors) else NUM_POINTS
     elements, passthrough, original = _as_elements(vectors)
     wcfg = C.WorldChangeConfig(attempts_per_change=config.attempts_per_change,
@@ -184,7 +184,48 @@ def local_prior(vectors: Sequence[Vector], rng: np.random.Generator,
             break
         except C.ChangeNotApplicable:
             continue
+    return elements, passthrough, original, records, n_points
+
+
+def local_prior(vectors: Sequence[Vector], rng: np.random.Generator,
+                config: LocalChangeConfig = LocalChangeConfig()) -> tuple[list[Vector], list[C.ChangeRecord]]:
+    """The prior of one frame with 1..max_changes local world changes (ids "v<index>"); the vectors as they
+    are when the frame has no site for any (a short or empty street)."""
+    elements, passthrough, original, records, n_points = _local_changes(vectors, rng, config)
     return _as_vectors(elements, records, original, n_points) + passthrough, records
 
 
-__all__ = ["BIAS_TYPES", "TOPOLOGY_BIASES", "BiasConfig", "LocalChangeConfig", "Vector", "biased_prior", "local_prior"]
+def _min_distance(a: np.ndarray, b: np.ndarray) -> float:
+    """Smallest distance between the points of (P, 2) a and (Q, 2) b."""
+    a, b = np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64)
+    return float(np.min(np.linalg.norm(a[:, None, :] - b[None, :, :], axis=-1)))
+
+
+def local_world(vectors: Sequence[Vector], dashed: Sequence[bool], rng: np.random.Generator,
+                config: LocalChangeConfig = LocalChangeConfig()
+                ) -> tuple[list[Vector], list[bool], list[C.ChangeRecord]]:
+    """The WORLD of one frame with 1..max_changes local changes, as a sensor sees a road rebuilt since the map
+    was drawn: (vectors, one dashed flag per vector, records). The changes are `local_prior`'s; what differs is
+    the side they are put on (the prior then is the map as it was, the frame's true vectors). A line keeps
+    its dashed flag through a change; a new line (an added lane's divider) is painted like the nearest line
+    of its class, a crossing is never dashed."""
+    if len(dashed) != len(vectors):
+        raise ValueError(f"local_world: {len(dashed)} dashed flags for {len(vectors)} vectors")
+    elements, passthrough, original, records, n_points = _local_changes(vectors, rng, config)
+    out = _as_vectors(elements, records, original, n_points)
+    flags = []
+    for e, (cls, pts) in zip(elements, out):
+        if e.id in original:
+            flags.append(bool(dashed[int(e.id[1:])]))
+            continue
+        same = [int(k[1:]) for k, (c, _) in original.items() if c == cls]
+        if cls == PED_CROSSING or not same:
+            flags.append(False)
+            continue
+        near = min(same, key=lambda j: _min_distance(original[f"v{j}"][1], pts))
+        flags.append(bool(dashed[near]))
+    return out + passthrough, flags + [False] * len(passthrough), records
+
+
+__all__ = ["BIAS_TYPES", "TOPOLOGY_BIASES", "BiasConfig", "LocalChangeConfig", "Vector", "biased_prior", "local_prior",
+           "local_world"]

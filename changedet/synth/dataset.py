@@ -30,7 +30,7 @@ import numpy as np
 import torch
 
 from changedet.paths import project_data_dir, shared_data_dir
-from changedet.synth.bias import TOPOLOGY_BIASES, LocalChangeConfig, biased_prior, local_prior
+from changedet.synth.bias import TOPOLOGY_BIASES, LocalChangeConfig, biased_prior, local_prior, local_world
 from changedet.synth.drives import DriveConfig, plan_traversals
 from changedet.synth.procedural import ProceduralConfig, procedural_world
 from changedet.synth.sensor import SensorConfig, dashed_flags, render_frame
@@ -43,7 +43,8 @@ from models.bev import DEFAULT_GRID, BEVGrid, nearest_first, rasterize
 # as prior (upper bound); "none" = no prior at all (empty prior: zero raster, no valid instance).
 EVAL_BIASES: tuple[str, ...] = ("mixed",) + TOPOLOGY_BIASES + ("rotation", "none", "clean")
 TRAIN_WORLDS: tuple[str, ...] = ("osm:helsinki", "osm:kotka", "procedural")
-CACHE_VERSION = 2  # bump when the cached arrays change meaning (2: OSM lane lines dashed, AV2 seams dropped)
+CACHE_VERSION = 3  # bump when the cached arrays change meaning (2: OSM lane lines dashed, AV2 seams dropped;
+#                    3: gt_dashed kept, for frames re-rendered from a changed world)
 
 
 PRIOR_MIXES: tuple[str, ...] = ("paper", "nightly")
@@ -67,11 +68,17 @@ class NightlyPriorMix:
     local: float = 0.4
     topology: float = 0.2
     local_changes: LocalChangeConfig = LocalChangeConfig()
+    world_side: float = 0.0  # share of the local frames whose change is made to the WORLD the sensor sees (the
+    #                          frame re-rendered, the true map as prior), as at night; the rest change the prior.
+    #                          A change made to the prior leaves marks in it (a kink, a taper) that a network can
+    #                          learn to spot without looking at the sensor; at night the prior has none
 
     def __post_init__(self) -> None:
         shares = (self.clean, self.local, self.topology)
         if any(v < 0 for v in shares) or abs(sum(shares) - 1.0) > 1e-6:
             raise ValueError(f"NightlyPriorMix shares must be >= 0 and sum to 1, got {shares}")
+        if not 0.0 <= self.world_side <= 1.0:
+            raise ValueError(f"NightlyPriorMix.world_side must be in [0, 1], got {self.world_side}")
 
 
 @dataclass(frozen=True)
@@ -118,6 +125,7 @@ class BaseFrames:
     sensor: np.ndarray  # (F, 3, H, W) float16
     gt_cls: np.ndarray  # (F, K) int64, -1 = padding
     gt_pts: np.ndarray  # (F, K, 20, 2) float32 ego metres (resampled)
+    gt_dashed: np.ndarray  # (F, K) bool: the sensor painted this vector dashed (re-rendering keeps it so)
     full_pts: np.ndarray  # (T, 2) float32 ego metres, all full-resolution vectors end to end
     full_start: np.ndarray  # (V,) int64 first row of each vector in full_pts
     full_len: np.ndarray  # (V,) int64 points of each vector
@@ -133,6 +141,10 @@ class BaseFrames:
         """Frame i's ground truth at 20 points: list of (cls, (20, 2) ego metres)."""
         keep = self.gt_cls[i] >= 0
         return [(int(c), p.astype(np.float64)) for c, p in zip(self.gt_cls[i][keep], self.gt_pts[i][keep])]
+
+    def true_dashed(self, i: int) -> list[bool]:
+        """Frame i's dashed flag per `true_vectors(i)` vector."""
+        return [bool(d) for d in self.gt_dashed[i][self.gt_cls[i] >= 0]]
 
     def full_vectors(self, i: int) -> list[tuple[int, np.ndarray]]:
         """Frame i's ground truth at full resolution (for the evaluator)."""
@@ -167,6 +179,7 @@ class BaseFrames:
             offset_t += len(p.full_pts)
         out["gt_cls"] = np.concatenate([_pad_k(p.gt_cls, k, -1) for p in parts])
         out["gt_pts"] = np.concatenate([_pad_k(p.gt_pts, k, 0.0) for p in parts])
+        out["gt_dashed"] = np.concatenate([_pad_k(p.gt_dashed, k, False) for p in parts])
         for name in ("sensor", "full_pts", "full_len", "full_cls", "poses", "world"):
             out[name] = np.concatenate([getattr(p, name) for p in parts])
         out["full_frame"], out["full_start"] = np.concatenate(frames), np.concatenate(starts)
@@ -294,7 +307,7 @@ def generate_frames(world: World, n_frames: int, rng: np.random.Generator, cfg: 
     index = WindowIndex(world.elements, grid.x_max, grid.y_max)
     by_id = {e.id: e for e in world.elements}
     dcfg = DriveConfig(duration_s=cfg.drive_duration_s)
-    sensor, gt_cls, gt_pts, poses = [], [], [], []
+    sensor, gt_cls, gt_pts, gt_dashed, poses = [], [], [], [], []
     full_pts, full_len, full_cls, full_frame = [], [], [], []
     attempts = 0
     while len(sensor) < n_frames:
@@ -318,14 +331,17 @@ def generate_frames(world: World, n_frames: int, rng: np.random.Generator, cfg: 
             # query_resampled returns the same vectors in the same order as query; match by position
             res = _match_resampled(full, res)
             f = len(sensor)
-            sensor.append(render_frame(full, rng, sensor_cfg, pose=(x, y, yaw), dashed=dashed_flags(full, by_id),
+            dashed = dashed_flags(full, by_id)
+            sensor.append(render_frame(full, rng, sensor_cfg, pose=(x, y, yaw), dashed=dashed,
                                        grid=grid).astype(np.float16))
             c = np.full(cfg.max_gt, -1, np.int64)
             p = np.zeros((cfg.max_gt, cfg.num_points, 2), np.float32)
-            for k, v in enumerate(res):
-                c[k], p[k] = v.cls, v.pts
+            d = np.zeros(cfg.max_gt, bool)
+            for k, v in enumerate(res):  # res[k] is full[k] resampled
+                c[k], p[k], d[k] = v.cls, v.pts, dashed[k]
             gt_cls.append(c)
             gt_pts.append(p)
+            gt_dashed.append(d)
             poses.append((x, y, yaw))
             for v in full:
                 full_pts.append(v.pts.astype(np.float32))
@@ -334,7 +350,7 @@ def generate_frames(world: World, n_frames: int, rng: np.random.Generator, cfg: 
                 full_frame.append(f)
     lens = np.asarray(full_len, np.int64)
     return BaseFrames(
-        sensor=np.stack(sensor), gt_cls=np.stack(gt_cls), gt_pts=np.stack(gt_pts),
+        sensor=np.stack(sensor), gt_cls=np.stack(gt_cls), gt_pts=np.stack(gt_pts), gt_dashed=np.stack(gt_dashed),
         full_pts=np.concatenate(full_pts) if full_pts else np.zeros((0, 2), np.float32),
         full_start=np.concatenate([[0], np.cumsum(lens)[:-1]]).astype(np.int64), full_len=lens,
         full_cls=np.asarray(full_cls, np.int64), full_frame=np.asarray(full_frame, np.int64),
@@ -447,19 +463,26 @@ def _split_counts(n: int, weights: np.ndarray) -> list[int]:
 # ---------------------------------------------------------------- samples and batches
 
 
+def nightly_kind(rng: np.random.Generator, mix: NightlyPriorMix) -> str:
+    """One draw of the nightly mix: "clean", "local" or "topology"."""
+    u = rng.random()
+    return "clean" if u < mix.clean else "local" if u < mix.clean + mix.local else "topology"
+
+
 def make_prior(true_vectors: list[tuple[int, np.ndarray]], bias: str, rng: np.random.Generator,
-               cfg: DatasetConfig = DatasetConfig()) -> list[tuple[int, np.ndarray]]:
-    """The prior vectors of one frame for a bias set ("train" draws a topology type)."""
+               cfg: DatasetConfig = DatasetConfig(), kind: str | None = None) -> list[tuple[int, np.ndarray]]:
+    """The prior vectors of one frame for a bias set ("train" draws a topology type; with the nightly mix,
+    `kind` is the mix's draw when the caller has made it)."""
     if bias == "none":
         return []
     if not true_vectors:
         return []
     if bias == "train" and cfg.prior_mix == "nightly":
-        u, mix = rng.random(), cfg.nightly
-        if u < mix.clean:
+        kind = nightly_kind(rng, cfg.nightly) if kind is None else kind
+        if kind == "clean":
             return [(c, np.asarray(p, np.float64).copy()) for c, p in true_vectors]
-        if u < mix.clean + mix.local:
-            prior, _ = local_prior(true_vectors, rng, mix.local_changes)
+        if kind == "local":
+            prior, _ = local_prior(true_vectors, rng, cfg.nightly.local_changes)
             return [(c, p) for c, p in prior if len(p) >= 2]
         kind = cfg.train_biases[int(rng.integers(len(cfg.train_biases)))]
     elif bias == "train":
@@ -476,13 +499,39 @@ def make_prior(true_vectors: list[tuple[int, np.ndarray]], bias: str, rng: np.ra
     return [(c, p) for c, p in prior if len(p) >= 2]
 
 
+def draw_inputs(frames: BaseFrames, i: int, bias: str, rng: np.random.Generator, cfg: DatasetConfig = DatasetConfig(),
+                grid: BEVGrid = DEFAULT_GRID
+                ) -> tuple[list[tuple[int, np.ndarray]], list[tuple[int, np.ndarray]] | None, np.ndarray | None]:
+    """Frame i's prior, and where the draw changes the WORLD instead (a nightly local change on the world
+    side, `NightlyPriorMix.world_side`), the changed world's vectors and its sensor frame (3, H, W) rendered
+    at the frame's pose; (prior, None, None) otherwise. The prior of a world-side frame is the frame's true
+    map, the map as it was before the road changed."""
+    true = frames.true_vectors(i)
+    kind = None
+    if bias == "train" and cfg.prior_mix == "nightly" and true:
+        mix = cfg.nightly
+        kind = nightly_kind(rng, mix)
+        if kind == "local" and mix.world_side > 0 and rng.random() < mix.world_side:
+            world, dashed, records = local_world(true, frames.true_dashed(i), rng, mix.local_changes)
+            keep = [k for k, (_, p) in enumerate(world) if len(p) >= 2]
+            world, dashed = [world[k] for k in keep], [dashed[k] for k in keep]
+            if records:
+                sensor = render_frame(world, rng, SensorConfig(), pose=tuple(frames.poses[i]), dashed=dashed,
+                                      grid=grid)
+                return true, world, sensor
+            return true, None, None  # no site for any change in this frame: a clean prior
+    return make_prior(true, bias, rng, cfg, kind), None, None
+
+
 def make_sample(frames: BaseFrames, i: int, prior: list[tuple[int, np.ndarray]], cfg: DatasetConfig = DatasetConfig(),
-                grid: BEVGrid = DEFAULT_GRID, capacity: int | None = None) -> dict:
+                grid: BEVGrid = DEFAULT_GRID, capacity: int | None = None,
+                truth: list[tuple[int, np.ndarray]] | None = None, sensor: np.ndarray | None = None) -> dict:
     """Frame i with a prior -> numpy arrays of one sample (model tensor interface, no batch axis).
 
     capacity: prior instance slots (default cfg.max_prior, the network's N; evaluation sets use
-    cfg.eval_prior_capacity)."""
-    truth = frames.true_vectors(i)
+    cfg.eval_prior_capacity). truth / sensor: a changed world's vectors and sensor frame (3, H, W) in place
+    of the frame's own (`draw_inputs`)."""
+    truth = frames.true_vectors(i) if truth is None else truth
     n_slots = cfg.max_prior if capacity is None else capacity
     raster_prior = prior  # M_R shows every prior vector in range: a raster has no instance limit
     prior = nearest_first(prior, cfg.max_prior, n_slots)  # the vector prior (DPQG tokens, anchors)
@@ -493,7 +542,7 @@ def make_sample(frames: BaseFrames, i: int, prior: list[tuple[int, np.ndarray]],
         pp[k] = np.clip(grid.normalize(_to_n_points(p, cfg.num_points)), 0.0, 1.0)
         pc[k], pv[k] = c, True
     return {
-        "sensor": frames.sensor[i].astype(np.float32),  # (3, H, W)
+        "sensor": (frames.sensor[i] if sensor is None else sensor).astype(np.float32),  # (3, H, W)
         "prior_pts": pp, "prior_cls": pc, "prior_valid": pv,
         "prior_raster": rasterize(raster_prior, grid).astype(np.float32),  # (3, H, W)
         "gt_raster": rasterize(truth, grid).astype(np.float32),  # (3, H, W)
@@ -536,14 +585,17 @@ class FrameSet:
     def __len__(self) -> int:
         return len(self.frames)
 
+    def _rng(self, i: int, epoch: int) -> np.random.Generator:
+        return np.random.default_rng([self.seed, epoch, i, EVAL_BIASES.index(self.bias) if self.bias in EVAL_BIASES else 99])
+
     def prior(self, i: int, epoch: int = 0) -> list[tuple[int, np.ndarray]]:
         """The seeded prior of frame i (a fresh draw per epoch in training)."""
-        rng = np.random.default_rng([self.seed, epoch, i, EVAL_BIASES.index(self.bias) if self.bias in EVAL_BIASES else 99])
-        return make_prior(self.frames.true_vectors(i), self.bias, rng, self.cfg)
+        return draw_inputs(self.frames, i, self.bias, self._rng(i, epoch), self.cfg, self.grid)[0]
 
     def sample(self, i: int, epoch: int = 0) -> dict:
         capacity = self.cfg.max_prior if self.bias == "train" else self.cfg.eval_prior_capacity
-        return make_sample(self.frames, i, self.prior(i, epoch), self.cfg, self.grid, capacity)
+        prior, truth, sensor = draw_inputs(self.frames, i, self.bias, self._rng(i, epoch), self.cfg, self.grid)
+        return make_sample(self.frames, i, prior, self.cfg, self.grid, capacity, truth, sensor)
 
     def batches(self, batch_size: int, shuffle: bool, epoch: int = 0) -> Iterator[dict]:
         """One pass over the set as collated batches (shuffled by (seed, epoch) when asked)."""
@@ -570,5 +622,6 @@ class FrameSet:
 
 __all__ = [
     "EVAL_BIASES", "TRAIN_WORLDS", "BaseFrames", "DatasetConfig", "FrameSet", "build_split", "cached_frames",
-    "collate", "generate_frames", "load_world", "make_prior", "make_sample", "validation_maps",
+    "collate", "draw_inputs", "generate_frames", "load_world", "make_prior", "make_sample", "nightly_kind",
+    "validation_maps",
 ]
