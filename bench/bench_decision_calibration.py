@@ -10,7 +10,7 @@ the test set and choose nothing):
 2. every kept store re-decided for each pair of floors on the grid (`changedet.decide.decide_tiles`),
    scoring the `changed` tiles against the scenario's truth tiles (those the metrics grade);
    (stage 1, vector votes off), then stage 2: the vector floors (`vec_min_m`, `vec_share`,
-   changedet.vector_evidence) beside stage 1's pair and with the erroneous votes off;
+   changedet.evidence.vectors) beside stage 1's pair and with the erroneous votes off;
 3. the recommended floors: no truly unchanged tile `changed` in any run, then the most true tiles
    found, then the fewest votes from unchanged tiles, then the lowest floors. Also printed: the
    share of unchanged rows that vote at each setting. `--reuse` re-decides the kept stores.
@@ -31,7 +31,7 @@ from pathlib import Path
 import numpy as np
 
 import sql as sql_files
-from changedet.bench_changes import REGION, ChangeBenchConfig, run_change_benchmark
+from changedet.bench.changes import REGION, ChangeBenchConfig, run_change_benchmark
 from changedet.decide import MODEL_DECISION, decide_tiles, tiles_in_state, traversal_votes
 from changedet.night import NightConfig
 from mapstore.store import MapStore

@@ -10,12 +10,12 @@ in for the network, which is excluded). Timed per traversal:
 
   * read:    touching every byte of the frames' arrays once (probabilities, observed, prior masks)
              - the floor any ingestion has to pay;
-  * cells:   `changedet.evidence.cell_evidence` (ego cells -> global cells, per-traversal means,
+  * cells:   `changedet.evidence.traversal.cell_evidence` (ego cells -> global cells, per-traversal means,
              tile summaries);
-  * map:     `changedet.evidence.local_map` (frame vectors merged into the traversal's local map);
-  * vectors: `changedet.vector_evidence.vector_disagreement` (the local map diffed against the prior
+  * map:     `changedet.evidence.traversal.local_map` (frame vectors merged into the traversal's local map);
+  * vectors: `changedet.evidence.vectors.vector_disagreement` (the local map diffed against the prior
              near the traversal, per tile and per prior element);
-  * store:   `changedet.ingest.ingest_traversals` into a fresh DuckDB file (one transaction per
+  * store:   `changedet.evidence.ingest.ingest_traversals` into a fresh DuckDB file (one transaction per
              `--batch` logs: MERGE of the cell deltas, tile rows, observations, registry rows);
 
 then one `changedet.decide.decide_tiles` over the region. It prints frames/s per stage, end to end
@@ -40,12 +40,12 @@ import torch
 from shapely.geometry import LineString, Polygon
 
 from changedet.decide import DecisionConfig, decide_tiles
-from changedet.evidence import EvidenceConfig, cell_evidence, local_map
-from changedet.infer import prior_near
-from changedet.ingest import IngestMeta, ingest_traversals
-from changedet.vector_evidence import vector_disagreement
-from changedet.metrics import tile_scores, truth_tiles
-from changedet.oracle import OracleConfig, OracleFrameSource
+from changedet.evidence.traversal import EvidenceConfig, cell_evidence, local_map
+from changedet.evidence.process import prior_near
+from changedet.evidence.ingest import IngestMeta, ingest_traversals
+from changedet.evidence.vectors import vector_disagreement
+from changedet.bench.metrics import tile_scores, truth_tiles
+from changedet.frames.oracle import OracleConfig, OracleFrameSource
 from mapstore.crs import tmerc_region
 from mapstore.elements import MapElement
 from mapstore.store import MapStore

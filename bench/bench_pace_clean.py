@@ -25,8 +25,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from changedet.benchmark import WEIGHTS_DIR
-from changedet.model_zoo import load_network
+from changedet.bench.model import WEIGHTS_DIR
+from changedet.frames.model_zoo import load_network
 from changedet.synth.dataset import DatasetConfig, FrameSet, cached_frames, collate, validation_maps
 from changedet.training import HELD_OUT_WORLDS
 from models.pace import ERRONEOUS, OCC_THRESHOLD

@@ -13,12 +13,12 @@ mostly measures the other jobs):
   bulk      the synthetic rows are generated and inserted by DuckDB itself (not the ingest path;
             only to reach the table size quickly), `bulk_chunk_rows` rows per transaction
   ingest    `--ingest-logs` synthetic logs of `--cells-per-log` cells each through the REAL ingest
-            path (`changedet.ingest.ingest_traversal`: one transaction per log with its registry row,
+            path (`changedet.evidence.ingest.ingest_traversal`: one transaction per log with its registry row,
             GROUP BY + MERGE into cell_evidence), first into an empty store, then into the full one:
             rows/s at both table sizes
   decide    `changedet.decide.decide_tiles` over all the region's per-(tile, log) rows (it rewrites
             `changed_tile_state` in its transaction; `sync` times that rewrite alone once more)
-  wgs84     `changedet.patches.refresh_tile_wgs84` (lon/lat bounds of every decided tile, pyproj)
+  wgs84     `changedet.patches.build.refresh_tile_wgs84` (lon/lat bounds of every decided tile, pyproj)
   query     the changed-tiles queries, as `changedet tiles --state changed` and `changedet sql --named
             tiles_changed_since` run them (read-only connection, views as TEMP views): median and p95
             of `--repeat` runs; target < 50 ms. `--road-share 1` decides every tile of the region
@@ -54,8 +54,8 @@ from pathlib import Path
 import numpy as np
 
 from changedet.decide import decide_tiles, sync_changed_tiles
-from changedet.evidence import TraversalEvidence
-from changedet.ingest import IngestMeta, ingest_traversal
+from changedet.evidence.traversal import TraversalEvidence
+from changedet.evidence.ingest import IngestMeta, ingest_traversal
 from mapstore import tiles
 from mapstore.crs import tmerc_region
 from mapstore.store import MapStore
@@ -203,7 +203,7 @@ WHERE k.region = ? AND k.state = ? ORDER BY k.region, k.tile_id"""
 
 def query_latency(db: Path, cfg: ScaleConfig, bbox: tuple[float, float, float, float]) -> dict:
     import sql as sql_files
-    from changedet.sqlshell import lock_down
+    from changedet.cli.sqlshell import lock_down
 
     out = {}
     with MapStore.open(db, read_only=True) as store:
@@ -390,7 +390,7 @@ def run(cfg: ScaleConfig, folder: Path) -> dict:
         t = _clock()
         n = sync_changed_tiles(store, REGION)
         res["sync"] = _since(t) | {"changed_tile_rows": n}
-        from changedet.patches import refresh_tile_wgs84
+        from changedet.patches.build import refresh_tile_wgs84
 
         t = _clock()
         with store.transaction():

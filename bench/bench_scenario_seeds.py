@@ -13,7 +13,7 @@ from __future__ import annotations
 import argparse
 import time
 
-from changedet.bench_changes import ChangeBenchConfig, _scenario
+from changedet.bench.changes import ChangeBenchConfig, _scenario
 from changedet.paths import shared_data_dir
 from changedet.synth.dataset import load_world, validation_maps
 from changedet.synth.simulate import SimulateConfig, make_scenario

@@ -6,7 +6,7 @@ every set, priors seeded per set) are scored with the chamfer-AP evaluator. Also
 IoU (reliable / erroneous / empty) against the Eq. 2 labels of the same frames, and model
 inference frames/s in the same run. Prints markdown tables; --json-out writes everything.
 
-Model names are those of changedet.model_zoo, so the ablations are scored too: the PriorMaskMap
+Model names are those of changedet.frames.model_zoo, so the ablations are scored too: the PriorMaskMap
 ones (paper Table 4, on the rotation set) and the PGMapNet ones (its paper's Table 2; PGMapNet
 reads the SD map and the memory, not the biased HD prior, so its rows do not depend on the bias).
 A model's checkpoint is ``<checkpoint-dir>/<name>_tiny.pt`` and must hold that model.
@@ -29,8 +29,8 @@ from pathlib import Path
 
 import torch
 
-from changedet.benchmark import WEIGHTS_DIR, BenchConfig, score_set, summary_row
-from changedet.model_zoo import PMM_ABLATIONS, canonical_name, is_pgmapnet, load_network, network_grid
+from changedet.bench.model import WEIGHTS_DIR, BenchConfig, score_set, summary_row
+from changedet.frames.model_zoo import PMM_ABLATIONS, canonical_name, is_pgmapnet, load_network, network_grid
 from changedet.synth.dataset import EVAL_BIASES, build_split, collate
 from changedet.synth.pg_inputs import split_worlds, with_pg_inputs
 from changedet.training import RunConfig

@@ -1,6 +1,6 @@
 """Benchmark (diagnostic): how far the network's vectors move away from the prior where the world changed.
 
-Vector votes (`changedet.vector_evidence`, `DecisionConfig.vec_min_m`) can only find a change the network's
+Vector votes (`changedet.evidence.vectors`, `DecisionConfig.vec_min_m`) can only find a change the network's
 vectors show. This re-runs the network over drives of a store kept by `bench.bench_decision_calibration`
 (a TRAINING world: the test maps choose nothing) and measures, per (tile, traversal) with >= 500 observed
 cells, the vector disagreement (prior unseen + vectors the prior lacks, metres) at several match tolerances,
@@ -21,10 +21,12 @@ from pathlib import Path
 import numpy as np
 from shapely import wkt
 
-from changedet.evidence import EvidenceConfig, traversal_evidence
-from changedet.infer import ModelFrameSource, PriorSnapshot, prior_near
-from changedet.logs import read_log
-from changedet.vector_evidence import vector_disagreement
+from changedet.evidence.traversal import EvidenceConfig, traversal_evidence
+from changedet.frames.network import ModelFrameSource
+from changedet.frames.snapshot import PriorSnapshot
+from changedet.evidence.process import prior_near
+from changedet.frames.logs import read_log
+from changedet.evidence.vectors import vector_disagreement
 from mapstore import tiles
 from mapstore.store import MapStore
 

@@ -5,7 +5,7 @@ The model (one tile, traversals k = 1..K that observed it well enough to vote):
 * hypothesis C = "the tile's prior is wrong (the world changed)", prior P(C) = `prior_change`;
 * each traversal casts a vote v_k = [erroneous share >= `vote_share` and err_mass >= `min_err_mass`],
   where the erroneous share is err_mass / (err_mass + rel_mass) over the tile's occupied
-  (prior-or-predicted) cells (`changedet.evidence`); a traversal that saw fewer than
+  (prior-or-predicted) cells (`changedet.evidence.traversal`); a traversal that saw fewer than
   `min_cells_observed` cells of the tile, or less than `min_occupied_mass` occupied mass, abstains;
   so does a traversal that found nothing wrong but saw less than `min_coverage` of the cells the
   tile's best-covering traversal saw (it may have missed the changed part: its "no" is no evidence);
@@ -14,7 +14,7 @@ The model (one tile, traversals k = 1..K that observed it well enough to vote):
   part that changed (another lane, a turn before the new crossing) has no say about it;
 * with `vec_min_m` set (the network preset), a traversal also votes "changed" when its local map and the
   prior disagree over at least `vec_min_m` metres (prior lines it looked at and did not see, plus vectors
-  the prior lacks; `changedet.vector_evidence`) that are at least `vec_share` of what it saw there;
+  the prior lacks; `changedet.evidence.vectors`) that are at least `vec_share` of what it saw there;
 * votes are conditionally independent given C with hit rate h = P(v = 1 | C) and false-alarm
   rate f = P(v = 1 | not C), so the log-odds of C are
       L = logit(prior_change) + sum_k w_k * (v_k log(h / f) + (1 - v_k) log((1 - h) / (1 - f)));
@@ -45,6 +45,7 @@ import numpy as np
 import pyarrow as pa
 
 import sql as sql_files
+from mapstore import tiles
 
 STATES = ("unchanged", "suspect", "changed", "patched")
 CHANGED_STATES = ("changed", "patched")  # the states changed_tile_state holds (its CHECK, sql/migrations/003)
@@ -70,7 +71,7 @@ class DecisionConfig:
     #                            ends or turns inside a tile sees ~20-40% of it, a full pass 100%
     err_cell_level: float = 0.5  # a cell is "found erroneous" when its mean erroneous probability over the
     #                              traversals that saw it is >= 0.5 (most of them saw the prior wrong there)
-    # --- vector votes (changedet.vector_evidence): a traversal also votes "changed" when its local map and the
+    # --- vector votes (changedet.evidence.vectors): a traversal also votes "changed" when its local map and the
     #     prior disagree over >= vec_min_m metres (prior unseen + vectors the prior lacks) and that is >= vec_share
     #     of (prior length seen + new length); None = off (the oracle's vectors are the truth plus noise: its
     #     cells alone reach the targets, DecisionConfig's defaults are left as they were measured)
@@ -110,7 +111,7 @@ class DecisionConfig:
                          f"{' / '.join(NETWORK_SOURCES)}")
 
 
-NETWORK_SOURCES = ("model", "pgmapnet")  # frame sources whose PACE comes from the network (changedet.infer, pg_source)
+NETWORK_SOURCES = ("model", "pgmapnet")  # frame sources whose PACE comes from the network (changedet.frames.network, pg_source)
 
 # Decisions for network frames (PriorMaskMap PACE), calibrated on the TRAINING geography only (the validation
 # maps in shared/data are the test set and were not used), for the shipped checkpoint (4,885 steps):
@@ -124,7 +125,7 @@ NETWORK_SOURCES = ("model", "pgmapnet")  # frame sources whose PACE comes from t
 # unchanged training tile `changed` and finds 1 of the 25; at 15, 1 false `changed` tile remains (the previous
 # checkpoint's preset, 0.12 / 15). Among the pairs without a false tile and with the most true ones, this one
 # has the fewest noise votes (0.7 % of unchanged rows), then the lowest floors (docs/results.md
-# "Decisions calibrated for network frames").
+# "Decision calibration for network frames").
 # Vector votes (`vec_min_m`) were swept too (stage 2 of the same command, beside these floors and alone): alone they
 # find 0 of the 25 changed training tiles at every floor (5-45 m, share 0-0.5), because this checkpoint's vectors
 # follow the prior where the world changed (bench/bench_vector_tolerance.py); they stay off here.
@@ -169,7 +170,7 @@ def traversal_votes(cells_observed: np.ndarray, err_mass: np.ndarray, rel_mass: 
 
     coverage: (N,) cells observed relative to the tile's best-covering traversal (`tile_coverage`);
     None = every traversal saw the whole tile.
-    vectors: (prior_m, missing_m, new_m), each (N,) metres (`changedet.vector_evidence`); used when
+    vectors: (prior_m, missing_m, new_m), each (N,) metres (`changedet.evidence.vectors`); used when
     `config.vec_min_m` is set: a row also votes when missing + new >= vec_min_m and >= vec_share of
     prior + new, and a tile whose prior is empty but where vectors were seen can vote at all.
     """
@@ -329,16 +330,15 @@ def sync_changed_tiles(store, region: str) -> int:
     """Rewrite the region's rows of `changed_tile_state` from `tile_state`; returns the rows written.
 
     Runs in one transaction (joins the caller's: call it inside the transaction that wrote `tile_state`).
-    'changed' / 'patched' tiles without WGS84 bounds get them first (pyproj, `changedet.patches.wgs84_bounds`,
+    'changed' / 'patched' tiles without WGS84 bounds get them first (pyproj, `mapstore.tiles.wgs84_bounds`,
     also stored in `tile_wgs84`), so the table's lon/lat are filled; ~1,000 tiles a night, milliseconds.
     """
-    from changedet.patches import wgs84_bounds  # patches builds on the decisions; imported only here
 
     with store.transaction():
         missing = np.asarray([r[0] for r in store.con.execute(
             sql_files.query("changed_tiles_missing_wgs84"), {"region": region}).fetchall()], dtype=np.int64)  # (M,)
         if len(missing):
-            b = wgs84_bounds(store.get_region(region), list(missing))  # (M, 4)
+            b = tiles.wgs84_bounds(store.get_region(region), list(missing))  # (M, 4)
             store.con.register("new_wgs84", pa.table({"tile_id": missing, "lon_min": b[:, 0], "lat_min": b[:, 1],
                                                       "lon_max": b[:, 2], "lat_max": b[:, 3]}))
             try:

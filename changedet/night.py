@@ -1,17 +1,17 @@
 """One night of the pipeline as plain functions (the Prefect flow `flows.nightly` only orchestrates them).
 
     discover_logs   new log folders under the logs root, minus the registry (ingested or quarantined)
-    run_log         one log -> its evidence (changedet.infer.process_log), or a quarantine verdict for a
+    run_log         one log -> its evidence (changedet.evidence.process.process_log), or a quarantine verdict for a
                     log that is bad for good (LogError); pure, runs in parallel workers
     merge_results   the single writer: each log's evidence with its registry row in one transaction
-                    (changedet.ingest), in log-id order so every runner leaves the same store;
+                    (changedet.evidence.ingest), in log-id order so every runner leaves the same store;
                     quarantined logs registered with their reason
     stream_merge    the same, streamed: logs are started at most `window` ahead of the merge front and
                     each is merged (and dropped) as soon as it and every earlier log have finished, so
                     the writer holds at most `window` logs' results whatever the size of the night
     regions_to_update  the regions with new (or, after a crash, undecided) evidence
-    update_region   decisions (changedet.decide), candidate patches (changedet.patches), vetting
-                    (changedet.vet), and with auto-apply the approved patches applied as map versions
+    update_region   decisions (changedet.decide), candidate patches (changedet.patches.build), vetting
+                    (changedet.patches.vet), and with auto-apply the approved patches applied as map versions
     export_tiles    the updated and the changed tiles of the current map as GeoJSON (RFC 7946)
     build_report    counts, changed tiles, patches, versions and timings as one JSON-able dict, and
                     `report_markdown` / `write_report` for the same report as files
@@ -35,13 +35,15 @@ from typing import Any
 
 import sql as sql_files
 from changedet.decide import DecisionConfig, decide_tiles, default_decision
-from changedet.evidence import EvidenceConfig, TraversalEvidence
-from changedet.infer import InferConfig, PriorSnapshot, process_log
-from changedet.ingest import IngestMeta, ingest_traversal
-from changedet.logs import META_FILE, REAL_SENSOR_KINDS, LogError, read_log
-from changedet.patch_lifecycle import apply_patch, list_patches, patch_summary
-from changedet.patches import PatchConfig, build_patches, patch_config_for_source
-from changedet.vet import VetConfig, vet_candidates
+from changedet.evidence.traversal import EvidenceConfig, TraversalEvidence
+from changedet.frames.network import InferConfig
+from changedet.frames.snapshot import PriorSnapshot
+from changedet.evidence.process import process_log
+from changedet.evidence.ingest import IngestMeta, ingest_traversal
+from changedet.frames.logs import META_FILE, REAL_SENSOR_KINDS, LogError, read_log
+from changedet.patches.lifecycle import apply_patch, list_patches, patch_summary
+from changedet.patches.build import PatchConfig, build_patches, patch_config_for_source
+from changedet.patches.vet import VetConfig, vet_candidates
 from mapstore.geojson_io import export_geojson
 from mapstore.versioning import PatchConflict
 
@@ -63,7 +65,7 @@ class NightConfig:
     def for_source(cls, name: str, auto_apply: bool = False) -> NightConfig:
         """The defaults with the default decisions for the frame source `name` (`changedet.decide.default_decision`:
         network frames carry far more erroneous-probability noise on unchanged tiles than the oracle) and its patch
-        defaults (`changedet.patches.patch_config_for_source`)."""
+        defaults (`changedet.patches.build.patch_config_for_source`)."""
         return cls(auto_apply=auto_apply, decision=default_decision(name), patch=patch_config_for_source(name))
 
 
@@ -214,7 +216,7 @@ def quarantine_log(store, log_id: str, region: str, reason: str, frames: int | N
 
 
 def merge_result(store, r: LogResult) -> LogOutcome:
-    """One log into the store: its evidence with its registry row in one transaction (changedet.ingest),
+    """One log into the store: its evidence with its registry row in one transaction (changedet.evidence.ingest),
     or, for a quarantine verdict, its registry row with the reason."""
     if r.status == "quarantined":
         quarantine_log(store, r.log_id, r.region, r.reason)

@@ -6,7 +6,7 @@ config only, a few MB), the loss CSV and loss-curve PNG beside them, the resume 
 ``project_data_dir()/runs/<out stem>/``, then validates on the real HD maps (mixed bias) and
 writes ``<out>.json``: config, data, steps, seed, validation mAP, training time.
 
-The model is any name of changedet.model_zoo (PriorMaskMap and its Table 4 ablations, the baselines,
+The model is any name of changedet.frames.model_zoo (PriorMaskMap and its Table 4 ablations, the baselines,
 PGMapNet and its Table 2 ablations); the checkpoint's meta records it ("model", "family", "range").
 PGMapNet trains on the same cached frames (on its range's grid) with its SD-map and memory rasters
 made at batch time (changedet.synth.pg_inputs: jittered SD, simulated memory) and its own loss.
@@ -23,8 +23,8 @@ from pathlib import Path
 
 import torch
 
-from changedet.benchmark import BenchConfig, score_set, summary_row
-from changedet.model_zoo import (
+from changedet.bench.model import BenchConfig, score_set, summary_row
+from changedet.frames.model_zoo import (
     AnyConfig,
     build_network,
     is_pgmapnet,
@@ -125,7 +125,7 @@ def run_training(config: str = "tiny", variant: str = "priormaskmap", out: Path 
                  pace_labels: tuple[int, int, float] | None = None, device: str = "cpu") -> dict:
     """Train (resuming if a resume file exists), save weights, validate, write the JSON; returns it.
 
-    variant: a model name (changedet.model_zoo, ablations included); range_name: PGMapNet's range;
+    variant: a model name (changedet.frames.model_zoo, ablations included); range_name: PGMapNet's range;
     model_cfg: a config to use instead of the named one (tests: a smaller network); init: a checkpoint
     of the same model to start from (fine-tuning: its weights, a fresh optimizer and schedule; the
     JSON records it and the total steps); stage: "full" or "pace" (encoder + PACE alone, PACE_STAGE_BATCH);

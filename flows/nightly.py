@@ -3,7 +3,7 @@
     nightly(db, logs, ...)
       discover    new log folders (not in the registry)                  changedet.night.discover_logs
       process     one task per log, in parallel on the chosen runner,    changedet.night.run_log
-                  retried on transient errors; a log bad for good comes   (-> changedet.infer.process_log)
+                  retried on transient errors; a log bad for good comes   (-> changedet.evidence.process.process_log)
                   back as a quarantine verdict and blocks nobody
       merge       the flow is the single writer: each log's evidence     changedet.night.stream_merge
                   with its registry row in one transaction, log-id order,
@@ -44,7 +44,9 @@ from prefect.artifacts import create_markdown_artifact, create_table_artifact
 from prefect.cache_policies import NO_CACHE
 
 from changedet import night
-from changedet.infer import FrameSourceError, ModelFrameSource, PriorSnapshot, make_source
+from changedet.frames.network import FrameSourceError, ModelFrameSource
+from changedet.frames.snapshot import PriorSnapshot
+from changedet.frames.sources import make_source
 from changedet.paths import project_data_dir
 from flows.runners import make_task_runner
 from mapstore.store import MapStore
@@ -225,7 +227,7 @@ def nightly(db: str, logs: str, runner: str = "thread", workers: int | None = No
 
 
 def _patch_tiles(store, patch_id: str) -> list[int]:
-    from changedet.patch_lifecycle import load_patch
+    from changedet.patches.lifecycle import load_patch
 
     return load_patch(store, patch_id).tiles
 

@@ -31,7 +31,8 @@ if str(_ROOT) not in sys.path:
     sys.path.insert(0, str(_ROOT))
 
 from changedet import night
-from changedet.infer import OracleFrameSource, PriorSnapshot
+from changedet.frames.network import OracleFrameSource
+from changedet.frames.snapshot import PriorSnapshot
 from mapstore.store import MapStore
 
 _COUNT = [0]  # statements executed through wrapped connections in this process

@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 from shapely.geometry import LineString, Polygon
 
-from changedet.oracle import OracleConfig, OracleFrameSource
+from changedet.frames.oracle import OracleConfig, OracleFrameSource
 from mapstore.elements import MapElement
 from mapstore.window import WindowIndex
 

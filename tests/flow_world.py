@@ -11,7 +11,7 @@ import shutil
 from dataclasses import dataclass
 from pathlib import Path
 
-from changedet.logs import GT_SUFFIX
+from changedet.frames.logs import GT_SUFFIX
 from changedet.synth.drives import DriveConfig
 from changedet.synth.mix import ChangeMix
 from changedet.synth.procedural import procedural_world

@@ -16,7 +16,7 @@ import shapely
 from shapely.geometry import LineString, Polygon
 
 from changedet.decide import sync_changed_tiles
-from changedet.patches import _cells_of
+from changedet.patches.build import _cells_of
 from mapstore import tiles
 from mapstore.crs import av2_city_region
 from mapstore.elements import MapElement

@@ -5,7 +5,7 @@ Prior (region 'rev', AV2 Pittsburgh frame): boundaries b1 (y = 10) and b2 (y = 2
 and c2 (x 70..74). The real world differs: d2 is painted over, b2 bulges out to y = 25 over
 x 5..45, and a new divider runs at y = 20.5 over x 60..100. Four traversals are written straight
 into the store with SQL (observations and cell evidence, the columns of sql/migrations/001),
-and two patch rows in the stored form of `changedet.patch_lifecycle` (ops as Op.to_json dicts):
+and two patch rows in the stored form of `changedet.patches.lifecycle` (ops as Op.to_json dicts):
   P1 (tile (0, 0)): retire d2, replace b2 - needs_review, one reason carrying '<script>';
   P2 (tile (1, 0)): add the new divider - approved.
 Run as a script to write the example pictures: `python tests/review_scenario.py docs/review`.
@@ -142,7 +142,7 @@ def make_store(path) -> Path:
 
 
 if __name__ == "__main__":
-    from changedet.review import render_review
+    from changedet.patches.review import render_review
 
     out = Path(sys.argv[1] if len(sys.argv) > 1 else "docs/review")
     with tempfile.TemporaryDirectory() as tmp:

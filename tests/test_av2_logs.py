@@ -14,7 +14,7 @@ import pytest
 from cli_run import run_cli
 from pyarrow import feather
 
-from changedet.logs import read_log
+from changedet.frames.logs import read_log
 from changedet.synth.av2_lidar import av2_frame, ego_pose_at, pose_xy_yaw, sweep_timestamps
 
 LOG_7FAB = "7fab2350-7eaf-3b7e-a39d-6937a4c1bede"  # 2 sweeps 0.1 s apart

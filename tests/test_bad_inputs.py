@@ -28,10 +28,11 @@ from cli_run import run
 from shapely.geometry import Polygon
 
 from changedet import night
-from changedet.evidence import TraversalEvidence
-from changedet.infer import OracleFrameSource, PriorSnapshot
-from changedet.ingest import IngestMeta, ingest_traversal
-from changedet.logs import LogError, LogMeta, Poses, write_log
+from changedet.evidence.traversal import TraversalEvidence
+from changedet.frames.network import OracleFrameSource
+from changedet.frames.snapshot import PriorSnapshot
+from changedet.evidence.ingest import IngestMeta, ingest_traversal
+from changedet.frames.logs import LogError, LogMeta, Poses, write_log
 from changedet.synth.procedural import procedural_world
 from mapstore.checksum import store_checksum
 from mapstore.crs import tmerc_region
@@ -230,7 +231,7 @@ def test_enormous_geojson_is_streamed_with_bounded_memory(tmp_path):
 
 @pytest.fixture()
 def patch_db(tmp_path) -> Path:
-    from changedet.patches import build_patches
+    from changedet.patches.build import build_patches
 
     store = S.make_store(tmp_path / "map.db")
     S.crosswalk_deleted(store)

@@ -1,4 +1,4 @@
-"""The end-to-end change benchmark (changedet.bench_changes) and the map-quality metrics it reports.
+"""The end-to-end change benchmark (changedet.bench.changes) and the map-quality metrics it reports.
 
 * metric units on hand-made geometry: modified tiles, detectable truth tiles, patch geometry error,
   change windows and the copy-prior AP;
@@ -19,8 +19,8 @@ import pytest
 import torch
 from shapely.geometry import LineString, Polygon
 
-from changedet import metrics as M
-from changedet.bench_changes import ChangeBenchConfig, run_change_benchmark
+from changedet.bench import metrics as M
+from changedet.bench.changes import ChangeBenchConfig, run_change_benchmark
 from changedet.cli import main
 from changedet.synth.mix import ChangeMix
 from changedet.synth.simulate import TruthChange
@@ -34,7 +34,7 @@ T00 = int(tiles.tile_id(0, 0))
 T10 = int(tiles.tile_id(1, 0))
 
 
-class _Patch:  # what the metrics read of a changedet.patches.Patch
+class _Patch:  # what the metrics read of a changedet.patches.model.Patch
     def __init__(self, tile_ids, ops):
         self.tiles, self.ops = tile_ids, ops
 

@@ -18,9 +18,10 @@ import pytest
 
 import sql as sql_files
 from changedet import decide
-from changedet.patch_lifecycle import apply_patch, rollback_patch
-from changedet.patches import build_patches, wgs84_bounds
-from changedet.vet import vet_candidates
+from changedet.patches.lifecycle import apply_patch, rollback_patch
+from changedet.patches.build import build_patches
+from mapstore.tiles import wgs84_bounds
+from changedet.patches.vet import vet_candidates
 from mapstore import tiles
 from mapstore.crs import av2_city_region
 from mapstore.store import MapStore

@@ -12,7 +12,7 @@ from cli_run import run
 @pytest.fixture()
 def db(tmp_path):
     """A store with one deleted crosswalk turned into a candidate patch (closed: the CLI opens it)."""
-    from changedet.patches import build_patches
+    from changedet.patches.build import build_patches
 
     store = S.make_store(tmp_path / "map.db")
     S.crosswalk_deleted(store)

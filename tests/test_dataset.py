@@ -110,7 +110,7 @@ def test_bad_sources(tmp_path):
 
 
 def test_copy_prior_benchmark(home):
-    from changedet.benchmark import bench_model
+    from changedet.bench.model import bench_model
 
     clean = bench_model("procedural:0", "copy-prior", None, frames=4, bias="clean", seed=2, data_cfg=CFG)
     assert clean["frames"] == 4

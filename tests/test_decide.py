@@ -18,9 +18,9 @@ from changedet.decide import (
     tiles_in_state,
     traversal_votes,
 )
-from changedet.evidence import traversal_evidence
-from changedet.ingest import IngestMeta, ingest_traversal
-from changedet.metrics import (
+from changedet.evidence.traversal import traversal_evidence
+from changedet.evidence.ingest import IngestMeta, ingest_traversal
+from changedet.bench.metrics import (
     MetricsConfig,
     event_detection,
     event_tiles,
@@ -28,7 +28,7 @@ from changedet.metrics import (
     tile_scores,
     truth_tiles,
 )
-from changedet.oracle import OracleConfig
+from changedet.frames.oracle import OracleConfig
 from mapstore import tiles
 from mapstore.crs import tmerc_region
 from mapstore.store import MapStore

@@ -8,9 +8,10 @@ import numpy as np
 import pytest
 
 from changedet import decide
-from changedet.bench_changes import ChangeBenchConfig
+from changedet.bench.changes import ChangeBenchConfig
 from changedet.decide import MODEL_DECISION, DecisionConfig, tile_posteriors, traversal_votes
-from changedet.infer import ModelFrameSource, make_source
+from changedet.frames.network import ModelFrameSource
+from changedet.frames.sources import make_source
 from changedet.night import NightConfig
 
 # one unchanged tile seen whole by three traversals, at the network's noise on the training worlds: erroneous

@@ -7,9 +7,9 @@ import pytest
 from evidence_world import CROSSWALK, oracle_traversal, poses_along, road_elements
 
 from changedet.decide import DecisionConfig
-from changedet.evidence import EvidenceConfig, cell_evidence, local_map, traversal_evidence
-from changedet.frame_outputs import FrameOutputs
-from changedet.oracle import OracleConfig, pace_labels
+from changedet.evidence.traversal import EvidenceConfig, cell_evidence, local_map, traversal_evidence
+from changedet.frames.outputs import FrameOutputs
+from changedet.frames.oracle import OracleConfig, pace_labels
 from mapstore import tiles
 from mapstore.window import ego_to_region
 from models.bev import DEFAULT_GRID

@@ -1,9 +1,9 @@
 """The optimised evidence paths against straightforward references on random inputs.
 
-`changedet.evidence.cell_evidence` (separable float32 cell index, one scatter per frame, tile
+`changedet.evidence.traversal.cell_evidence` (separable float32 cell index, one scatter per frame, tile
 blocks instead of a sort) is compared with a per-sample float64 reference (every BEV cell centre
 through `ego_to_region`, `tiles.cell_of`, `np.add.at`); its fast frame check with
-`FrameOutputs.validate`; and the numpy pre-grouping of `changedet.ingest` with a dict.
+`FrameOutputs.validate`; and the numpy pre-grouping of `changedet.evidence.ingest` with a dict.
 """
 
 from __future__ import annotations
@@ -15,10 +15,10 @@ import numpy as np
 import pytest
 import torch
 
-from changedet import ingest
-from changedet.evidence import EvidenceConfig, TraversalEvidence, cell_evidence
-from changedet.frame_outputs import FrameOutputs, FrameVector
-from changedet.ingest import IngestMeta
+from changedet.evidence import ingest
+from changedet.evidence.traversal import EvidenceConfig, TraversalEvidence, cell_evidence
+from changedet.frames.outputs import FrameOutputs, FrameVector
+from changedet.evidence.ingest import IngestMeta
 from mapstore import tiles
 from mapstore.window import ego_to_region
 from models.bev import DEFAULT_GRID
@@ -204,7 +204,7 @@ def test_ingest_pregrouping_matches_a_dict_reference():
 
 
 def test_sensor_coverage_fills_the_gaps_between_lidar_rings_not_the_shadows():
-    from changedet.infer import sensor_coverage
+    from changedet.frames.network import sensor_coverage
 
     hits = np.zeros((60, 40), dtype=bool)
     hits[::2, :] = True  # a return on every other row, as far rings thin out

@@ -14,9 +14,13 @@ import numpy as np
 import pytest
 from flow_world import REGION, snapshot
 
-from changedet import cli, metrics, night
-from changedet.infer import FrameSourceError, ModelFrameSource, OracleFrameSource, PriorSnapshot, process_log
-from changedet.logs import LogError
+from changedet import cli, night
+
+from changedet.bench import metrics
+from changedet.frames.network import FrameSourceError, ModelFrameSource, OracleFrameSource
+from changedet.frames.snapshot import PriorSnapshot
+from changedet.evidence.process import process_log
+from changedet.frames.logs import LogError
 from changedet.synth.simulate import read_truth
 from mapstore.store import MapStore
 

@@ -26,8 +26,8 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from shapely.geometry import LineString, Polygon
 
-from changedet.fuse import ObservedVector, fuse
-from changedet.logs import (
+from changedet.patches.fuse import ObservedVector, fuse
+from changedet.frames.logs import (
     FRAMES_FILE,
     META_FILE,
     OBSERVED_FILE,

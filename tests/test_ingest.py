@@ -10,9 +10,9 @@ import pytest
 import shapely
 from evidence_world import oracle_traversal, poses_along, road_elements
 
-from changedet import ingest
-from changedet.evidence import traversal_evidence
-from changedet.ingest import IngestMeta, ingest_traversal, ingest_traversals
+from changedet.evidence import ingest
+from changedet.evidence.traversal import traversal_evidence
+from changedet.evidence.ingest import IngestMeta, ingest_traversal, ingest_traversals
 from mapstore.crs import tmerc_region
 from mapstore.store import MapStore
 

@@ -10,7 +10,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
-from changedet.logs import (
+from changedet.frames.logs import (
     FRAMES_FILE,
     META_FILE,
     OBSERVED_FILE,

@@ -332,7 +332,7 @@ def test_anchored_queries_start_as_the_prior(batch):
 
 
 def test_checkpoints_older_than_anchors_load_without_them(tmp_path):
-    from changedet.model_zoo import load_network
+    from changedet.frames.model_zoo import load_network
     from models.train import config_to_dict, save_weights
 
     model = build_model(replace(tiny(), anchor_queries=False))

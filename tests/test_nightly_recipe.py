@@ -94,7 +94,7 @@ def test_osm_extracts_of_other_towns_are_training_worlds(data_dir):
 
 
 def test_the_pace_stage_trains_encoder_and_pace_only(tmp_path, monkeypatch, data_dir):
-    from changedet.model_zoo import load_network
+    from changedet.frames.model_zoo import load_network
     from changedet.training import RunConfig, run_training
     from models.config import tiny
 

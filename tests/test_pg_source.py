@@ -1,4 +1,4 @@
-"""PGMapNet as the vector source (changedet.pg_source): PACE from PriorMaskMap, vectors from PGMapNet.
+"""PGMapNet as the vector source (changedet.frames.pg_source): PACE from PriorMaskMap, vectors from PGMapNet.
 
 Tiny networks with random weights (saved with models.train.save_weights into tmp) on a small simulated
 procedural scenario (no SD layer in the store: the SD map is derived from the lane graph), one log's
@@ -25,18 +25,13 @@ import pytest
 import torch
 from cli_run import run_cli
 
-from changedet.frame_outputs import FrameOutputs
-from changedet.infer import (
-    FrameSourceError,
-    InferConfig,
-    ModelFrameSource,
-    OracleFrameSource,
-    PriorSnapshot,
-    make_source,
-)
-from changedet.ingest import IngestMeta, ingest_traversal
-from changedet.logs import list_logs, read_log
-from changedet.pg_source import (
+from changedet.frames.outputs import FrameOutputs
+from changedet.frames.network import FrameSourceError, InferConfig, ModelFrameSource, OracleFrameSource
+from changedet.frames.snapshot import PriorSnapshot
+from changedet.frames.sources import make_source
+from changedet.evidence.ingest import IngestMeta, ingest_traversal
+from changedet.frames.logs import list_logs, read_log
+from changedet.frames.pg_source import (
     DEFAULT_PG_CHECKPOINT,
     PGFrameSource,
     RegionContext,
@@ -88,7 +83,7 @@ def world(tmp_path_factory):
         st.import_result(ImportResult(tmerc_region(REGION, 24.94, 60.17), w.elements, w.lanes, source="procedural"))
         simulate(st, REGION, logs, SIM)
         first = list_logs(logs)[0]
-        from changedet.infer import process_log
+        from changedet.evidence.process import process_log
 
         ev = process_log(PriorSnapshot.from_store(st, REGION, context=False), first, OracleFrameSource())
         ingest_traversal(st, REGION, first.name, ev, IngestMeta(observed_at=datetime(2024, 1, 1, tzinfo=UTC)))
@@ -195,7 +190,7 @@ def test_missing_checkpoint_and_cli_error(world, capsys, tmp_path):
 
 
 def test_bench_changes_reports_the_vector_source(world, capsys):
-    from changedet.bench_changes import ChangeBenchConfig, run_change_benchmark
+    from changedet.bench.changes import ChangeBenchConfig, run_change_benchmark
 
     cfg = ChangeBenchConfig(random_drives_per_night=0, duration_s=5.0)
     res = run_change_benchmark("procedural", 1, 1, seed=2, frames="model", cfg=cfg, checkpoint=world["pmm"],

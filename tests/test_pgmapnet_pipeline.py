@@ -14,7 +14,7 @@ import torch
 
 torch.set_num_threads(1)
 
-from changedet import model_zoo as Z
+from changedet.frames import model_zoo as Z
 from changedet.synth.dataset import FrameSet, cached_frames, collate, load_world
 from changedet.synth.pg_inputs import PGInputConfig, simulated_memory, with_pg_inputs
 from models.bev import DEFAULT_GRID
@@ -141,7 +141,7 @@ def test_cli_rejects_bad_model_flags(home):
 
 
 def test_train_pgmapnet_then_bench_loads_it(home, data_dir):  # validates on the real maps
-    from changedet.benchmark import bench_model
+    from changedet.bench.model import bench_model
     from changedet.training import RunConfig, run_training
 
     out = home / "pg.pt"

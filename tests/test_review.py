@@ -1,4 +1,4 @@
-"""Review pictures and their HTML index (`changedet.review`, `changedet review`), checked in headless Chromium."""
+"""Review pictures and their HTML index (`changedet.patches.review`, `changedet review`), checked in headless Chromium."""
 
 from __future__ import annotations
 
@@ -14,8 +14,8 @@ import pytest
 import review_scenario as S
 from cli_run import run
 
-from changedet.patch_lifecycle import PatchError, load_patch
-from changedet.review import ReviewError, error_raster, patch_frame, render_review
+from changedet.patches.lifecycle import PatchError, load_patch
+from changedet.patches.review import ReviewError, error_raster, patch_frame, render_review
 from mapstore.store import MapStore
 
 CHROMIUM = Path("/usr/bin/chromium")

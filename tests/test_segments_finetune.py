@@ -88,7 +88,7 @@ def test_prior_raster_shows_every_prior_line_not_only_the_nearest_n():
     assert s["prior_valid"].sum() == 5  # the vector prior: the N nearest instances
     np.testing.assert_array_equal(s["prior_raster"], rasterize(prior).astype(np.float32))  # the raster: all 12
 
-    from changedet.infer import InferConfig, prior_inputs
+    from changedet.frames.network import InferConfig, prior_inputs
     from mapstore.window import EgoVector
 
     vecs = [EgoVector(element_id=f"e{k}", cls=c, pts=p) for k, (c, p) in enumerate(prior)]
@@ -102,7 +102,7 @@ SMALL = dict(embed_dim=32, ffn_dim=64, stem_channels=8, pace_head_channels=8, nu
 
 
 def test_finetune_starts_from_the_checkpoint_and_records_it(home, data_dir):
-    from changedet.model_zoo import load_network
+    from changedet.frames.model_zoo import load_network
     from changedet.training import RunConfig, run_training, side_paths
     from models.config import tiny
 

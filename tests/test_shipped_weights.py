@@ -9,8 +9,8 @@ import json
 import pytest
 from cli_run import run_cli
 
-from changedet.benchmark import WEIGHTS_DIR
-from changedet.model_zoo import load_network
+from changedet.bench.model import WEIGHTS_DIR
+from changedet.frames.model_zoo import load_network
 
 SHIPPED = ("priormaskmap", "hrmapnet", "noprior", "pgmapnet")
 WEIGHTS_BUDGET_BYTES = 20 * 1024 * 1024  # issue 16: the weights folder <= 20 MB in all

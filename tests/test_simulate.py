@@ -11,7 +11,7 @@ import shapely
 from flow_world import REGION, SIM
 
 from changedet import cli
-from changedet.logs import list_logs, read_ground_truth, read_log
+from changedet.frames.logs import list_logs, read_ground_truth, read_log
 from changedet.synth.simulate import (
     SimulateConfig,
     make_scenario,

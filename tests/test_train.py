@@ -96,7 +96,7 @@ def test_minutes_budget_sets_a_horizon(tmp_path):
 
 
 def test_checkpoint_loads_and_predicts_the_same(tmp_path):
-    from changedet.benchmark import load_model
+    from changedet.bench.model import load_model
 
     model = _model().eval()
     save_weights(model, tmp_path / "w.pt", {"steps": 0})

@@ -1,4 +1,4 @@
-"""Validation-frame pictures (changedet/val_pictures.py): a small PriorMaskMap checkpoint draws its
+"""Validation-frame pictures (changedet/bench/val_pictures.py): a small PriorMaskMap checkpoint draws its
 four-panel PNGs and an index; checkpoints without PACE are refused before anything is written."""
 
 from __future__ import annotations
@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from changedet.synth.dataset import FrameSet, cached_frames, load_world
-from changedet.val_pictures import ValPictureConfig, _frame_indices, save_val_pictures
+from changedet.bench.val_pictures import ValPictureConfig, _frame_indices, save_val_pictures
 from models.config import tiny
 from models.priormaskmap import build_model
 from models.train import save_weights

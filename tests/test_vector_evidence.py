@@ -1,4 +1,4 @@
-"""Vector evidence (changedet.vector_evidence): a traversal's local map diffed against the prior per tile,
+"""Vector evidence (changedet.evidence.vectors): a traversal's local map diffed against the prior per tile,
 stored beside the PACE masses, and the vector votes of the network preset (changedet.decide)."""
 
 from __future__ import annotations
@@ -13,10 +13,10 @@ from shapely.geometry import LineString, Polygon
 
 from changedet.decide import decide_tiles, tiles_in_state
 from changedet.decide import DecisionConfig, traversal_votes, vector_votes
-from changedet.evidence import EvidenceConfig, traversal_evidence
-from changedet.vector_evidence import outlines, sample_points, vector_disagreement
+from changedet.evidence.traversal import EvidenceConfig, traversal_evidence
+from changedet.evidence.vectors import outlines, sample_points, vector_disagreement
 import sql as sql_files
-from changedet.ingest import IngestMeta, ingest_traversal
+from changedet.evidence.ingest import IngestMeta, ingest_traversal
 from mapstore import tiles
 from mapstore.crs import tmerc_region
 from mapstore.store import MapStore

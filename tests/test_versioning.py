@@ -7,7 +7,7 @@ import pytest
 import shapely
 from shapely.geometry import LineString
 
-from changedet.patch_lifecycle import (
+from changedet.patches.lifecycle import (
     PatchError,
     apply_patch,
     approve_patch,
@@ -16,8 +16,8 @@ from changedet.patch_lifecycle import (
     rollback_patch,
     save_patch,
 )
-from changedet.patches import Patch, build_patches
-from changedet.vet import vet_candidates
+from changedet.patches.build import Patch, build_patches
+from changedet.patches.vet import vet_candidates
 from mapstore.geojson_io import export_features
 from mapstore.store import MapStore, StoreError
 from mapstore.versioning import Op, PatchConflict, apply_ops, live_snapshot, revert, rollback

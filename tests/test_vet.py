@@ -6,9 +6,9 @@ import patch_scenarios as S
 import pytest
 from shapely.geometry import LineString, Polygon
 
-from changedet.patch_lifecycle import load_patch
-from changedet.patches import Patch, build_patches
-from changedet.vet import VetConfig, op_reasons, vet, vet_candidates
+from changedet.patches.lifecycle import load_patch
+from changedet.patches.build import Patch, build_patches
+from changedet.patches.vet import VetConfig, op_reasons, vet, vet_candidates
 from mapstore.versioning import Op
 
 

@@ -11,9 +11,9 @@ import patch_scenarios as S
 import pytest
 
 import sql as sql_files
-from changedet.patch_lifecycle import apply_patch, save_patch
-from changedet.patches import Patch, build_patches
-from changedet.vet import vet_candidates
+from changedet.patches.lifecycle import apply_patch, save_patch
+from changedet.patches.build import Patch, build_patches
+from changedet.patches.vet import vet_candidates
 from mapstore import tiles
 from mapstore.crs import av2_city_region
 

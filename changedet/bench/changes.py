@@ -11,12 +11,12 @@
   3. per night: write that night's logs, then the nightly steps as plain functions (`changedet.night`:
      discover, run_log per log with the chosen frame source, merge, decide / patch / vet, auto-apply of
      the approved patches);
-  4. score against the truth (`changedet.metrics`): tile precision / recall / F1 of changed tiles, event
+  4. score against the truth (`changedet.bench.metrics`): tile precision / recall / F1 of changed tiles, event
      recall and delay in traversals, false updates, chamfer AP in the changed areas of the map before
      (copy-prior) and after the update, patch geometry error and retire accuracy.
 
 With `frames="model"`, `vectors` picks the network whose vectors build the patches: "priormaskmap" (the
-one that also gives PACE) or "pgmapnet" / "pgmapnet:PATH" (`changedet.pg_source.PGFrameSource`: PACE
+one that also gives PACE) or "pgmapnet" / "pgmapnet:PATH" (`changedet.frames.pg_source.PGFrameSource`: PACE
 still from PriorMaskMap). The patch geometry error is also reported under a key naming that source,
 ``patch_geometry_error_<source>`` (source "oracle" with oracle frames), so runs with either compare.
 
@@ -36,13 +36,15 @@ from typing import Any
 import numpy as np
 import shapely
 
-from changedet import metrics as M
+from changedet.bench import metrics as M
 from changedet.decide import MODEL_DECISION, DecisionConfig, default_decision
-from changedet.infer import ModelFrameSource, PriorSnapshot, make_source
+from changedet.frames.network import ModelFrameSource
+from changedet.frames.snapshot import PriorSnapshot
+from changedet.frames.sources import make_source
 from changedet.night import NightConfig, discover_logs, merge_results, run_log, tile_states, update_region
-from changedet.patch_lifecycle import list_patches
-from changedet.patches import patch_config_for_source
-from changedet.pg_source import PG_SPEC, PGFrameSource, parse_pg_spec
+from changedet.patches.lifecycle import list_patches
+from changedet.patches.build import patch_config_for_source
+from changedet.frames.pg_source import PG_SPEC, PGFrameSource, parse_pg_spec
 from changedet.synth.drives import DriveConfig
 from changedet.synth.mix import ChangeMix
 from changedet.synth.simulate import SimulateConfig, make_scenario, write_night, write_truth
@@ -332,7 +334,7 @@ def _voting_tiles(ev, dcfg) -> set[int]:
 def score(scenario, prior, current, lanes, patches, detected: set[int], traversal_tiles: list[set[int]],
           changed_after: list[set[int]], observed: set[int], cfg: ChangeBenchConfig = ChangeBenchConfig(),
           voting_tiles: list[set[int]] | None = None) -> dict[str, Any]:
-    """All metrics of one finished run against the scenario's truth (see `changedet.metrics`)."""
+    """All metrics of one finished run against the scenario's truth (see `changedet.bench.metrics`)."""
     records = scenario.records
     ev_tiles = M.event_tiles(records, cfg.metrics, prior, scenario.true_elements)
     truth, ignore = M.truth_tiles(records, cfg.metrics, prior, scenario.true_elements)

@@ -10,7 +10,7 @@
    it (inference with the shipped checkpoint, or the oracle; evidence; decisions; patches; vetting;
    auto-apply), printing what it found;
 4. at the end, what a map engineer wants to see: the changed tiles, every patch with its vetting
-   outcome, the map versions created, metrics against the truth (`changedet.metrics`: tile
+   outcome, the map versions created, metrics against the truth (`changedet.bench.metrics`: tile
    precision / recall / F1, change events found and after how many nights, false updates; and the
    map error in the changed areas before and after, as the mean symmetric distance between the
    map's and the true world's geometry there), and where the GeoJSON and the review pages are.
@@ -34,8 +34,8 @@ import shapely
 from rich.console import Console
 from rich.table import Table
 
-from changedet import metrics
-from changedet.infer import default_source_kind
+from changedet.bench import metrics
+from changedet.frames.sources import default_source_kind
 from changedet.paths import project_data_dir
 from changedet.synth.drives import DriveConfig
 from changedet.synth.simulate import SimulateConfig, make_scenario, truth_dir, write_night, write_truth
@@ -269,7 +269,7 @@ def run_demo(night_runner: NightRunner, out: str | Path | None = None, frames: s
 
 def _results(res: DemoResult, scenario, detected_after: list[set[int]], cfg: DemoConfig, con: Console) -> None:
     from changedet.night import tile_states
-    from changedet.patch_lifecycle import list_patches
+    from changedet.patches.lifecycle import list_patches
 
     with MapStore.open(res.db, read_only=True) as store:
         states = tile_states(store, cfg.region)
@@ -281,7 +281,7 @@ def _results(res: DemoResult, scenario, detected_after: list[set[int]], cfg: Dem
         review_index, review_note = None, ""
         if patches:
             try:
-                from changedet.review import render_review
+                from changedet.patches.review import render_review
 
                 review_index = render_review(store, cfg.region, None, res.out / "review")
             except Exception as e:  # noqa: BLE001 - the demo reports the pictures it could not draw and goes on

@@ -159,7 +159,7 @@ def detectable_tiles(record: Any, prior: dict[str, Any], true: dict[str, Any],
 
 def _visible(g: BaseGeometry, other: dict[str, Any], config: MetricsConfig) -> np.ndarray:
     """Points of an added (removed) geometry farther than `min_detectable_m` from the other world's lines of any
-    class: the evidence is class-agnostic occupancy (changedet.evidence), so a crossing outline drawn on kerbs
+    class: the evidence is class-agnostic occupancy (changedet.evidence.traversal), so a crossing outline drawn on kerbs
     and lane lines that stay (common in Lanelet2, whose crosswalk lanelets are bounded by them) is not visible."""
     pts = sample_points(g, config.detect_spacing_m)
     near = [e.geom for e in other.values() if e.geom.distance(g) <= config.min_detectable_m]
@@ -515,7 +515,7 @@ def _nearest_true(g: BaseGeometry, cls: int, area: BaseGeometry, index, radius: 
 
 
 def _op_area(patch: Any) -> BaseGeometry:
-    from changedet.patches import group_area
+    from changedet.patches.build import group_area
 
     return group_area(list(patch.tiles))
 
@@ -524,7 +524,7 @@ def patch_geometry_error(patches: Sequence[Any], true_elements: Sequence[Any],
                          config: QualityConfig = QualityConfig()) -> dict[str, Any]:
     """Chamfer error of applied adds / replaces against the true world, inside each patch's tiles.
 
-    patches: objects with `.tiles` and `.ops` (changedet.patches.Patch). A trimmed replace (a retire of the
+    patches: objects with `.tiles` and `.ops` (changedet.patches.model.Patch). A trimmed replace (a retire of the
     part inside the group) is not a geometry and is scored by `retire_accuracy`. An op with no true element of
     its class within `geom_match_radius_m` counts `geom_cap_m` (a wrong addition). Returns n, unmatched,
     median_m, p90_m, mean_m and the per-op errors."""

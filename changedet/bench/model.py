@@ -6,7 +6,7 @@ bias set (EVAL_BIASES), runs the model and scores its vectors against the full-r
 truth with the chamfer-AP evaluator (MapTR protocol). "copy-prior" scores the biased prior itself
 as predictions with score 1: the honest baseline any prior-based method must beat.
 
-Models are named as in changedet.model_zoo (ablations included, e.g. ``priormaskmap-novec``,
+Models are named as in changedet.frames.model_zoo (ablations included, e.g. ``priormaskmap-novec``,
 ``pgmapnet-nosd``); a checkpoint records which model it holds, so ``--checkpoint`` alone is enough.
 PGMapNet models get their SD-map and memory rasters (changedet.synth.pg_inputs: the map's SD layer,
 derived from its lane graph where it has no OSM one; simulated memory), frames on their range's grid
@@ -21,7 +21,7 @@ from pathlib import Path
 
 import torch
 
-from changedet.model_zoo import (
+from changedet.frames.model_zoo import (
     BASE_MODELS,
     canonical_name,
     is_pgmapnet,
@@ -36,7 +36,7 @@ from models.bev import DEFAULT_GRID
 from models.evaluator import EvalConfig, evaluate
 from models.priormaskmap import PriorMaskMap, postprocess
 
-# base names; ablations (changedet.model_zoo) are accepted too
+# base names; ablations (changedet.frames.model_zoo) are accepted too
 MODEL_CHOICES: tuple[str, ...] = BASE_MODELS + ("copy-prior",)
 WEIGHTS_DIR = ROOT / "models" / "weights"
 DEFAULT_CHECKPOINT = WEIGHTS_DIR / "priormaskmap_tiny.pt"
@@ -107,7 +107,7 @@ def bench_model(map_source: str, model: str | None = None, checkpoint: str | Pat
                 pg_cfg: PGInputConfig = PGInputConfig()) -> dict:
     """Score `model` on `frames` fresh seeded frames of `map_source` with the `bias` prior set.
 
-    model: a model name (changedet.model_zoo) or "copy-prior"; None: the model the checkpoint holds
+    model: a model name (changedet.frames.model_zoo) or "copy-prior"; None: the model the checkpoint holds
     (priormaskmap without a checkpoint). With both, the checkpoint must hold that model."""
     if model is not None and model != "copy-prior":
         canonical_name(model)  # ValueError for an unknown name

@@ -25,7 +25,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 import torch
 
-from changedet.model_zoo import is_pgmapnet, load_network
+from changedet.frames.model_zoo import is_pgmapnet, load_network
 from changedet.synth.dataset import EVAL_BIASES, DatasetConfig, FrameSet, build_split, collate
 from changedet.synth.pictures import CLASS_COLOURS
 from changedet.synth.sensor import CH_INTENSITY

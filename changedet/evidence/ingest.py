@@ -1,6 +1,6 @@
 """Ingestion of per-traversal evidence into the tile store (DuckDB), one transaction per batch.
 
-A drive log's evidence (`changedet.evidence.TraversalEvidence`) is written together with its
+A drive log's evidence (`changedet.evidence.traversal.TraversalEvidence`) is written together with its
 row in the log registry (`logs`), so a crash leaves all of a log's evidence or none, and a
 rerun skips logs already registered (DESIGN.md, "Storage"). Deltas are registered with DuckDB
 as Arrow tables (zero-copy from numpy) and merged with set-based SQL from `sql/queries/`:
@@ -10,7 +10,7 @@ as Arrow tables (zero-copy from numpy) and merged with set-based SQL from `sql/q
   log) and the per-traversal means to the sums;
 * `tile_traversals`: one row per (tile, log);
 * `observations`: the traversal's local-map vectors as WKB plus bounding box;
-* `element_traversals`: per (tile, prior element, log) the vector evidence (`changedet.vector_evidence`).
+* `element_traversals`: per (tile, prior element, log) the vector evidence (`changedet.evidence.vectors`).
 
 `ingest_traversals` writes several logs in ONE transaction (the flow, as single writer, merges
 what its workers return); `ingest_traversal` is the one-log case.
@@ -27,8 +27,8 @@ import pyarrow as pa
 import shapely
 
 import sql as sql_files
-from changedet.evidence import TraversalEvidence
-from changedet.logs import check_log_id
+from changedet.evidence.traversal import TraversalEvidence
+from changedet.frames.logs import check_log_id
 from mapstore.tiles import CELLS_IN_TILE
 
 

@@ -37,7 +37,7 @@ import shapely
 import torch
 from shapely.geometry import LineString, Polygon
 
-from changedet.frame_outputs import EMPTY, ERR, PROB_SUM_TOL, REL, FrameOutputs
+from changedet.frames.outputs import EMPTY, ERR, PROB_SUM_TOL, REL, FrameOutputs
 from mapstore import tiles
 from mapstore.window import ego_to_region
 from models.bev import DEFAULT_GRID, NUM_CLASSES, NUM_POINTS, BEVGrid
@@ -70,7 +70,7 @@ class EvidenceConfig:
     polygon_complete_share: float = 0.8  # outlines with >= this share of the largest's area are averaged
     min_frames: int = 2  # a track seen in fewer key frames is dropped (spurious single-frame vectors)
     simplify_tol_m: float = 0.02  # drop collinear points of output lines (2 cm, far below map accuracy)
-    # --- vector evidence (changedet.vector_evidence) ---
+    # --- vector evidence (changedet.evidence.vectors) ---
     vec_spacing_m: float = 0.5  # points along prior and observed lines: one per evidence cell
     vec_match_tol_m: float = 1.0  # a point with a same-class line of the other side this near is matched
     #                               (= merge_tol_m; the evaluator's middle threshold)
@@ -96,7 +96,7 @@ class Observation:
 
 @dataclass
 class ElementEvidence:
-    """Per (tile, prior element) vector evidence of one traversal (`changedet.vector_evidence`), metres."""
+    """Per (tile, prior element) vector evidence of one traversal (`changedet.evidence.vectors`), metres."""
 
     tile_id: np.ndarray  # (E,) int64
     element_id: np.ndarray  # (E,) object str: the prior element's id
@@ -128,7 +128,7 @@ class TraversalEvidence:
     tile_err_mass: np.ndarray  # (T,) float64, over occupied cells
     tile_rel_mass: np.ndarray  # (T,) float64, over occupied cells
     observations: list[Observation] = field(default_factory=list)
-    # per-tile vector evidence (changedet.vector_evidence), metres; None = not computed (counts as 0)
+    # per-tile vector evidence (changedet.evidence.vectors), metres; None = not computed (counts as 0)
     tile_vec_prior_m: np.ndarray | None = None  # (T,) prior length in well-seen cells
     tile_vec_missing_m: np.ndarray | None = None  # (T,) ... of it with no traversal vector near
     tile_vec_new_m: np.ndarray | None = None  # (T,) traversal vector length with no prior element near

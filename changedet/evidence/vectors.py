@@ -1,6 +1,6 @@
 """Vector evidence of one traversal: where its local map and the prior disagree, per tile, in metres.
 
-The cell evidence (`changedet.evidence`) says how erroneous PACE found a tile's prior cells. The
+The cell evidence (`changedet.evidence.traversal`) says how erroneous PACE found a tile's prior cells. The
 network's vectors say the same thing a second way, and often more clearly: an anchored query whose
 prior element is gone gets a low score and leaves no vector (a deleted crosswalk), a free query
 finds a line or crossing the prior lacks (an inserted crosswalk), a moved line is seen where the
@@ -15,7 +15,7 @@ prior is not. Per (tile, traversal):
                     same class within `vec_match_tol_m` (the drive saw something the prior lacks).
 
 The first two are also kept per (tile, prior element) (`ElementEvidence`): patches retire a prior element
-that several drives looked at and did not see (`changedet.patches`), not only one whose cells PACE found
+that several drives looked at and did not see (`changedet.patches.build`), not only one whose cells PACE found
 erroneous.
 
 Lengths are measured on points resampled every `vec_spacing_m` along each geometry (each point stands
@@ -33,7 +33,7 @@ import shapely
 from scipy.spatial import cKDTree
 from shapely.geometry.base import BaseGeometry
 
-from changedet.evidence import ElementEvidence, EvidenceConfig, Observation, TraversalEvidence
+from changedet.evidence.traversal import ElementEvidence, EvidenceConfig, Observation, TraversalEvidence
 from mapstore import tiles
 from mapstore.elements import MapElement
 from models.bev import NUM_CLASSES

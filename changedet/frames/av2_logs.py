@@ -16,7 +16,7 @@ time than 1 / rate to the last kept one is skipped).
 Everything is read and checked before anything is written: missing or unreadable poses, a truncated
 feather, a sweep with no pose near its timestamp, a sweep whose pose is outside the region's map; each
 is one `AV2LogError` line naming the file, and no log folder is written. The write itself is atomic
-(`changedet.logs.write_log`).
+(`changedet.frames.logs.write_log`).
 """
 
 from __future__ import annotations
@@ -30,14 +30,14 @@ import numpy as np
 import pyarrow as pa
 
 import sql as sql_files
-from changedet.logs import LogError, LogMeta, Poses, check_log_id, write_log
+from changedet.frames.logs import LogError, LogMeta, Poses, check_log_id, write_log
 from changedet.synth.av2_lidar import GroundRaster, av2_frame, sweep_timestamps
 from changedet.synth.drives import NS_PER_S, DriveConfig, pose_table_at, read_av2_pose_table
 from mapstore.crs import AV2_CITY_ORIGINS, Region, av2_city_region
 from mapstore.importers.av2 import parse_archive_name
 from models.bev import DEFAULT_GRID
 
-SENSOR_KIND = "av2_lidar_bev"  # one of changedet.logs.REAL_SENSOR_KINDS: frames from a real AV2 lidar
+SENSOR_KIND = "av2_lidar_bev"  # one of changedet.frames.logs.REAL_SENSOR_KINDS: frames from a real AV2 lidar
 POSE_FILE = "city_SE3_egovehicle.feather"
 
 

@@ -1,8 +1,8 @@
 """Frame inference: one drive log -> per-frame `FrameOutputs` -> the traversal's evidence.
 
 The frame sources share one interface, `source.frames(log, prior, context=None) -> list[FrameOutputs]`,
-where `log` is a validated `changedet.logs.DriveLog`, `prior` a `mapstore.window.WindowIndex` over the
-region's prior map and `context` the region's `changedet.pg_source.RegionContext` (SD roads and earlier
+where `log` is a validated `changedet.frames.logs.DriveLog`, `prior` a `mapstore.window.WindowIndex` over the
+region's prior map and `context` the region's `changedet.frames.pg_source.RegionContext` (SD roads and earlier
 observations; only PGMapNet reads it):
 
 * `ModelFrameSource(checkpoint)` - the shipped PriorMaskMap network. Per frame: the prior window
@@ -13,17 +13,17 @@ observations; only PGMapNet reads it):
   sensor frame from the log; frames batched through the network; outputs are the PACE
   probabilities (softmax of `pace_logits`), the refined mask beta and the scored vectors
   (`models.priormaskmap.postprocess`, ego metres) above `score_threshold`.
-* `PGFrameSource(pg_checkpoint)` (`changedet.pg_source`) - the same PriorMaskMap for PACE and beta (the
+* `PGFrameSource(pg_checkpoint)` (`changedet.frames.pg_source`) - the same PriorMaskMap for PACE and beta (the
   decisions), PGMapNet for the vectors (the patches). `make_source("model", "pgmapnet")` or
   `"pgmapnet:PATH"` selects it: what `changedet run --model pgmapnet[:PATH]` passes through the flow.
-* `OracleFrameSource()` - `changedet.oracle` on the log's ground truth (kept beside the log,
-  `changedet.logs.read_ground_truth`) and the same prior window: for tests, benchmarks of the
+* `OracleFrameSource()` - `changedet.frames.oracle` on the log's ground truth (kept beside the log,
+  `changedet.frames.logs.read_ground_truth`) and the same prior window: for tests, benchmarks of the
   aggregation, and `changedet run --frames oracle` on simulated logs. Its noise is seeded per log
   (from the log id), so a log gives the same evidence whichever worker processes it.
 
 `process_log(prior, log_dir, source)` reads and validates the log (a defect is a `LogError`, which
 the nightly flow quarantines), runs the source and returns the `TraversalEvidence`
-(`changedet.evidence.traversal_evidence`). It writes nothing, so workers run it in parallel and the
+(`changedet.evidence.traversal.traversal_evidence`). It writes nothing, so workers run it in parallel and the
 flow, the single writer, merges what they return. `PriorSnapshot` carries one region's prior (and, by
 default, its `RegionContext`) to the workers: it pickles as its elements and rows and builds its
 window indexes once per process.
@@ -39,12 +39,9 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from changedet.evidence import EvidenceConfig, TraversalEvidence, traversal_evidence
-from changedet.frame_outputs import FrameOutputs, FrameVector
-from changedet.logs import DriveLog, LogError, read_ground_truth, read_log
+from changedet.frames.logs import DriveLog, LogError, read_ground_truth
+from changedet.frames.outputs import FrameOutputs, FrameVector
 from changedet.paths import ROOT
-from changedet.vector_evidence import traversal_box, vector_disagreement
-from mapstore.elements import MapElement
 from mapstore.window import WindowIndex
 from models.bev import DEFAULT_GRID, NUM_POINTS, nearest_first, rasterize, resample_polyline
 
@@ -61,7 +58,7 @@ class FrameSourceError(RuntimeError):
 class InferConfig:
     batch_size: int = 16  # frames per forward pass: the tiny network at 16 x (3, 200, 100) is ~100 MB on CPU
     score_threshold: float = 0.3  # vectors scoring lower are dropped; the local map also needs >= 2 key
-    #                               frames per track (changedet.evidence), so a low threshold is safe
+    #                               frames per track (changedet.evidence.traversal), so a low threshold is safe
     max_prior: int = 35  # prior instances per frame (the paper's N = 35; changedet.synth.dataset trains so)
     prior_capacity: int = 70  # prior instances passed on, nearest first: the network examines them N at a time
     num_points: int = NUM_POINTS  # points per prior vector fed to the network (20)
@@ -99,77 +96,26 @@ class FrameSource(Protocol):
     def frames(self, log: DriveLog, prior: WindowIndex, context: Any = None) -> list[FrameOutputs]: ...
 
 
-# ---------------------------------------------------------------- the prior, shipped to workers
-
-
-class PriorSnapshot:
-    """One region's prior map at one version (and its RegionContext); pickles as its elements and rows,
-    indexes lazily (once per process)."""
-
-    def __init__(self, region: str, version: int, elements: list[MapElement], context: Any = None):
-        self.region = region
-        self.version = int(version)
-        self.elements = list(elements)
-        self.context = context  # changedet.pg_source.RegionContext or None
-        self._index: WindowIndex | None = None
-        self._lock = threading.Lock()
-
-    @classmethod
-    def from_store(cls, store, region: str, version: int | None = None, context: bool = True) -> PriorSnapshot:
-        """The region's prior at `version` (default current); `context`: also read its SD roads and
-        observations for PGMapNet (rows only; parsed and indexed in the worker that needs them)."""
-        from changedet.pg_source import RegionContext
-
-        v = store.current_version(region) if version is None else int(version)
-        return cls(region, v, store.elements(region, v), RegionContext.from_store(store, region) if context else None)
-
-    @property
-    def index(self) -> WindowIndex:
-        with self._lock:
-            if self._index is None:
-                self._index = WindowIndex(self.elements)
-            return self._index
-
-    def bounds(self, margin: float) -> tuple[float, float, float, float] | None:
-        """(xmin, ymin, xmax, ymax) of the prior grown by `margin`; None for an empty prior."""
-        if not self.elements:
-            return None
-        import shapely
-
-        b = shapely.bounds(np.array([e.geom for e in self.elements], dtype=object))  # (N, 4)
-        return (float(b[:, 0].min() - margin), float(b[:, 1].min() - margin),
-                float(b[:, 2].max() + margin), float(b[:, 3].max() + margin))
-
-    def __getstate__(self) -> dict:
-        return {"region": self.region, "version": self.version, "elements": self.elements, "context": self.context}
-
-    def __setstate__(self, state: dict) -> None:
-        self.__init__(state["region"], state["version"], state["elements"], state.get("context"))
-
-
-# ---------------------------------------------------------------- the oracle source
-
-
 def log_seed(log_id: str, seed: int = 0) -> int:
     """A stable per-log seed (crc32 of the id, mixed with `seed`): the same whichever worker runs the log."""
     return (zlib.crc32(log_id.encode("utf-8")) ^ (seed * 0x9E3779B1)) & 0xFFFFFFFF
 
 
 class OracleFrameSource:
-    """`changedet.oracle.OracleFrameSource` driven by the ground truth beside each log."""
+    """`changedet.frames.oracle.OracleFrameSource` driven by the ground truth beside each log."""
 
     name = "oracle"
     vectors = "oracle"
     needs_context = False
 
     def __init__(self, config=None, seed: int = 0):
-        from changedet.oracle import OracleConfig
+        from changedet.frames.oracle import OracleConfig
 
         self.config = config if config is not None else OracleConfig()
         self.seed = int(seed)
 
     def frames(self, log: DriveLog, prior: WindowIndex, context: Any = None) -> list[FrameOutputs]:
-        from changedet.oracle import OracleFrameSource as Oracle
+        from changedet.frames.oracle import OracleFrameSource as Oracle
 
         try:
             gt = read_ground_truth(log.path)
@@ -319,66 +265,5 @@ class ModelFrameSource:
         return out
 
 
-def make_source(kind: str, checkpoint: str | Path | None = None, seed: int = 0) -> FrameSource:
-    """A frame source by name: "model" or "oracle".
-
-    For "model", `checkpoint` is a PriorMaskMap checkpoint (default the shipped one), or "pgmapnet" /
-    "pgmapnet:PATH": the shipped PriorMaskMap for PACE and PGMapNet (default models/weights/pgmapnet_tiny.pt)
-    for the vectors (changedet.pg_source.PGFrameSource)."""
-    from changedet.pg_source import PGFrameSource, parse_pg_spec
-
-    pg = parse_pg_spec(checkpoint)
-    if kind == "model":
-        return PGFrameSource(pg) if pg is not None else ModelFrameSource(checkpoint)
-    if kind == "oracle":
-        if pg is not None:
-            raise ValueError(f"--model {checkpoint}: PGMapNet vectors need the model frame source (--frames model)")
-        return OracleFrameSource(seed=seed)
-    raise ValueError(f"unknown frame source {kind!r}; expected one of {', '.join(FRAME_SOURCES)}")
-
-
-def default_source_kind() -> str:
-    """"model" when the shipped checkpoint exists, else "oracle" (the demo's fallback)."""
-    return "model" if DEFAULT_CHECKPOINT.is_file() else "oracle"
-
-
-# ---------------------------------------------------------------- one log
-
-
-def process_log(prior: PriorSnapshot | WindowIndex | Any, log_dir: str | Path, source: FrameSource,
-                evidence_config: EvidenceConfig = EvidenceConfig(), config: InferConfig = InferConfig()
-                ) -> TraversalEvidence:
-    """Evidence of one drive log (pure: reads the log, writes nothing).
-
-    prior: a PriorSnapshot of the log's region, a WindowIndex (no RegionContext: not for PGMapNet), or an open
-    MapStore (its region's current prior and context are read). LogError for a defective log, FrameSourceError when the source cannot run,
-    ValueError when the log belongs to another region than the snapshot."""
-    log_dir = Path(log_dir)
-    bounds, context = None, None
-    if isinstance(prior, PriorSnapshot):
-        bounds = prior.bounds(config.region_margin_m)
-    log = read_log(log_dir, bounds)
-    if isinstance(prior, PriorSnapshot):
-        if log.meta.region != prior.region:
-            raise ValueError(f"log {log.log_id} is for region {log.meta.region!r}, the prior is of {prior.region!r}")
-        index, context = prior.index, prior.context
-    elif isinstance(prior, WindowIndex):
-        index = prior
-    else:  # a MapStore
-        snap = PriorSnapshot.from_store(prior, log.meta.region)
-        log = read_log(log_dir, snap.bounds(config.region_margin_m))
-        index, context = snap.index, snap.context
-    frames = source.frames(log, index, context)
-    ev = traversal_evidence(frames, evidence_config)
-    return vector_disagreement(ev, prior_near(index, ev), ev.observations, evidence_config)
-
-
-def prior_near(index: WindowIndex, ev: TraversalEvidence) -> list:
-    """The prior elements whose bbox meets the tiles the traversal observed (region frame)."""
-    box = traversal_box(ev)
-    return [] if box is None else index.elements_in_box(*box)
-
-
 __all__ = ["DEFAULT_CHECKPOINT", "FRAME_SOURCES", "FrameSource", "FrameSourceError", "InferConfig",
-           "ModelFrameSource", "OracleFrameSource", "PriorSnapshot", "default_source_kind", "load_checkpoint",
-           "log_seed", "make_source", "prior_inputs", "process_log"]
+           "ModelFrameSource", "OracleFrameSource", "load_checkpoint", "log_seed", "prior_inputs", "sensor_coverage"]

@@ -29,7 +29,7 @@ from typing import Any
 import cv2
 import numpy as np
 
-from changedet.frame_outputs import EMPTY, ERR, REL, FrameOutputs, FrameVector
+from changedet.frames.outputs import EMPTY, ERR, REL, FrameOutputs, FrameVector
 from models.bev import DEFAULT_GRID, NUM_POINTS, BEVGrid, rasterize, resample_polyline
 
 

@@ -1,7 +1,7 @@
 """What one frame of inference hands to the change-detection stages (`FrameOutputs`).
 
 Both frame sources produce it: the network (PriorMaskMap) and the oracle
-(`changedet.oracle`, ground truth plus controllable noise), so evidence, decisions and
+(`changedet.frames.oracle`, ground truth plus controllable noise), so evidence, decisions and
 patches can be tested and measured apart from the network.
 
 Arrays are on the ego BEV grid of `models.bev` (200 rows x 100 columns at 0.3 m, row 0 =

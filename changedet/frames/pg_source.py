@@ -1,12 +1,12 @@
 """PGMapNet as the vector source of frame inference: decisions from PriorMaskMap, vectors from PGMapNet.
 
-`PGFrameSource` is a `changedet.infer.ModelFrameSource` (the shipped PriorMaskMap, whose PACE
+`PGFrameSource` is a `changedet.frames.network.ModelFrameSource` (the shipped PriorMaskMap, whose PACE
 probabilities and refined mask beta drive the evidence and the tile decisions) whose per-frame vectors,
-the ones `changedet.evidence.local_map` merges into the traversal's local map and `changedet.patches`
+the ones `changedet.evidence.traversal.local_map` merges into the traversal's local map and `changedet.patches.build`
 fuses into patches, come from a PGMapNet checkpoint instead of PriorMaskMap's own decoder.
 
 PGMapNet reads two rasters beside the sensor frame (models/pgmapnet.py), made here per frame on the
-network's own grid (`changedet.model_zoo.network_grid`) from the region's `RegionContext`:
+network's own grid (`changedet.frames.model_zoo.network_grid`) from the region's `RegionContext`:
 
 * ``sd_raster (1, H, W)``: the region's SD road layer (the store's ``sd_roads``, e.g. OSM ways). An
   HD-only region (AV2, Lanelet2, procedural imports have no SD layer) gets one derived from its lane
@@ -18,7 +18,7 @@ network's own grid (`changedet.model_zoo.network_grid`) from the region's `Regio
   drawn one channel per class as the training simulation draws them
   (`changedet.synth.pg_inputs.simulated_memory`). Zeros where nothing was observed yet.
 
-`RegionContext` is read once per region by `changedet.infer.PriorSnapshot.from_store` (the flow is the
+`RegionContext` is read once per region by `changedet.frames.snapshot.PriorSnapshot.from_store` (the flow is the
 store's single writer, so workers cannot open the store themselves) and travels to the workers inside
 the snapshot: it pickles as its rows and builds its window indexes (and a derived SD map) lazily, once
 per process, like the snapshot's prior index. The networks are not pickled either: a worker loads both
@@ -41,14 +41,14 @@ import numpy as np
 import shapely
 
 import sql as sql_files
-from changedet.infer import (
+from changedet.frames.logs import DriveLog, LogError
+from changedet.frames.network import (
     _MODEL_CACHE,
     _MODEL_LOCK,
     FrameSourceError,
     InferConfig,
     ModelFrameSource,
 )
-from changedet.logs import DriveLog, LogError
 from changedet.paths import ROOT
 from changedet.synth.pg_inputs import PGInputConfig
 from changedet.synth.sdmap import NO_OFFSET, SDMapConfig, derive_sd_roads
@@ -179,7 +179,7 @@ def load_pg_checkpoint(path: str | Path):
     if not path.is_file():
         raise FrameSourceError(f"no PGMapNet checkpoint at {path}; train one with "
                                f"`changedet train --model pgmapnet --config tiny --out {path} --minutes M`")
-    from changedet.model_zoo import is_pgmapnet, load_network, network_grid
+    from changedet.frames.model_zoo import is_pgmapnet, load_network, network_grid
 
     try:
         model, spec, _ = load_network(path)

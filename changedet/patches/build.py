@@ -3,7 +3,7 @@
 `build_patches(store, region, cfg)`:
   1. groups the region's `changed` tiles into connected groups (8-connectivity on tile ids);
   2. per group, fuses the observations of all traversals inside the group's area
-     (`changedet.fuse`: support = distinct drive logs);
+     (`changedet.patches.fuse`: support = distinct drive logs);
   3. matches every fused element to the live prior elements of its class in the group by
      geometry, never by id: a fused line is first cut into the runs that follow one prior line each
      (`split_along_prior`: a chain of prior segments, a kerb and its corner), then each piece goes to
@@ -22,13 +22,13 @@
          with an erroneous share >= `retire_min_err_share` of the occupied mass, or that
          >= `retire_min_traversals` drives looked at (>= `retire_vec_seen_share` of it in cells they saw
          well) and did not see (>= `retire_vec_missing_share` of that without a vector of theirs near;
-         `element_traversals`, changedet.vector_evidence), with no more than `retire_vec_max_seen_by`
+         `element_traversals`, changedet.evidence.vectors), with no more than `retire_vec_max_seen_by`
          of the drives that looked seeing it; an element
          mostly outside the group (< `retire_inside_share` of it inside) is trimmed instead
          (a replace keeping its longest part outside the group);
   5. writes one `candidate` patch per group with ops, provenance (base version, logs, support,
      per-tile evidence) and confidence; pending patches of the same tiles are superseded.
-Vetting (`changedet.vet`) and applying (`changedet.patch_lifecycle`) come after.
+Vetting (`changedet.patches.vet`) and applying (`changedet.patches.lifecycle`) come after.
 """
 
 from __future__ import annotations
@@ -37,7 +37,6 @@ import hashlib
 import json
 from collections import deque
 from dataclasses import dataclass, field
-from datetime import datetime
 from typing import Any
 
 import numpy as np
@@ -48,19 +47,17 @@ from shapely.geometry.base import BaseGeometry
 from shapely.ops import substring
 
 import sql as sql_files
-from changedet.fuse import FuseConfig, FusedElement, ObservedVector, clip_to_area, fuse
+from changedet.patches.fuse import FuseConfig, FusedElement, ObservedVector, clip_to_area, fuse
+from changedet.patches.lifecycle import save_patch, supersede
+from changedet.patches.model import PATCH_STATUSES, PENDING, Patch, patch_confidence  # noqa: F401  (Patch is built here)
 from mapstore import tiles
 from mapstore.elements import PED_CROSSING, MapElement
 from mapstore.store import MapStore
 from mapstore.versioning import Op
 
-PATCH_STATUSES = ("candidate", "approved", "needs_review", "rejected", "applied", "rolled_back")
-PENDING = ("candidate", "needs_review", "approved")
-
-
 @dataclass(frozen=True)
 class PatchConfig:
-    fuse: FuseConfig = field(default_factory=FuseConfig)  # clustering / fusion (changedet.fuse)
+    fuse: FuseConfig = field(default_factory=FuseConfig)  # clustering / fusion (changedet.patches.fuse)
     changed_states: tuple[str, ...] = ("changed",)  # tile states that start a patch (changedet.decide)
     match_tol_m: float = 1.75  # half a lane width (3.5 m): farther lines are other elements
     crossing_match_tol_m: float = 3.0  # centroid distance of the same crossing (a crossing is ~4 m wide)
@@ -89,33 +86,6 @@ def patch_config_for_source(name: str) -> PatchConfig:
     """The patch defaults for a frame source's `.name`: retiring by vectors off for "pgmapnet", whose vectors
     build patches but do not decide (issue 8: decisions come from PriorMaskMap's PACE)."""
     return PatchConfig(retire_by_vectors=name != "pgmapnet")
-
-
-@dataclass
-class Patch:
-    """A set of operations for one connected group of changed tiles."""
-
-    patch_id: str
-    region: str
-    tiles: list[int]
-    ops: list[Op]
-    provenance: dict[str, Any]
-    confidence: float
-    status: str = "candidate"
-    reasons: list[str] = field(default_factory=list)
-    applied_version: int | None = None
-    created_at: datetime | None = None
-
-    @property
-    def base_version(self) -> int | None:
-        v = self.provenance.get("base_version")
-        return None if v is None else int(v)
-
-    def op_counts(self) -> dict[str, int]:
-        out = {"add": 0, "retire": 0, "replace": 0}
-        for op in self.ops:
-            out[op.kind] += 1
-        return out
 
 
 # ---------------------------------------------------------------- tile groups
@@ -516,13 +486,6 @@ def _patch_id(region: str, base: int, tile_ids: list[int], ops: list[Op]) -> str
     return "P" + h.hexdigest()[:11]
 
 
-def patch_confidence(ops: list[Op], prov: dict[str, Any]) -> float:
-    """Mean posterior of the group's tiles x the weakest op's confidence (in [0, 1])."""
-    post = [t["posterior"] for t in prov["evidence"].values() if t["posterior"] is not None]
-    p = float(np.mean(post)) if post else 1.0
-    return float(p * min(op.evidence.get("confidence", 1.0) for op in ops))
-
-
 # ---------------------------------------------------------------- whole region
 
 
@@ -534,7 +497,7 @@ def refresh_tile_wgs84(store: MapStore, region: str) -> int:
         "WHERE s.region = ? AND g.tile_id IS NULL", [region]).fetchall()]
     if not missing:
         return 0
-    rows = wgs84_bounds(reg, missing)
+    rows = tiles.wgs84_bounds(reg, missing)
     store.con.register("_wgs", pa.table({"tile_id": np.array(missing, np.int64), "lon_min": rows[:, 0],
                                          "lat_min": rows[:, 1], "lon_max": rows[:, 2], "lat_max": rows[:, 3]}))
     try:
@@ -545,29 +508,11 @@ def refresh_tile_wgs84(store: MapStore, region: str) -> int:
     return len(missing)
 
 
-WGS84_EDGE_SAMPLES = 5  # points per tile edge: a 50 m edge bends by far less than 1e-9 deg in UTM
-
-
-def wgs84_bounds(region, tile_ids: list[int]) -> np.ndarray:
-    """(T, 4) lon_min, lat_min, lon_max, lat_max of tiles, from points along their edges."""
-    xmin, ymin, xmax, ymax = tiles.tile_bounds(np.asarray(tile_ids, dtype=np.int64))  # (T,) each
-    t = np.linspace(0.0, 1.0, WGS84_EDGE_SAMPLES)  # (S,)
-    xs = np.concatenate([xmin[:, None] + (xmax - xmin)[:, None] * t, np.repeat(xmax[:, None], len(t), 1),
-                         xmin[:, None] + (xmax - xmin)[:, None] * t, np.repeat(xmin[:, None], len(t), 1)], axis=1)
-    ys = np.concatenate([np.repeat(ymin[:, None], len(t), 1), ymin[:, None] + (ymax - ymin)[:, None] * t,
-                         np.repeat(ymax[:, None], len(t), 1), ymin[:, None] + (ymax - ymin)[:, None] * t], axis=1)
-    lon, lat = region.to_wgs84(xs.ravel(), ys.ravel())
-    lon, lat = lon.reshape(xs.shape), lat.reshape(xs.shape)  # (T, 4S)
-    return np.stack([lon.min(1), lat.min(1), lon.max(1), lat.max(1)], axis=1)
-
-
 def build_patches(store: MapStore, region: str, cfg: PatchConfig = PatchConfig()) -> list[Patch]:
     """Candidate patches for every connected group of changed tiles; written to `patches` (one transaction).
 
     Returns the patches written now (a group whose identical patch is already stored is skipped). Pending
     patches that share tiles with a new one are marked rejected ("superseded by ...")."""
-    from changedet.patch_lifecycle import save_patch, supersede
-
     store.get_region(region)
     marks = ", ".join("?" * len(cfg.changed_states))
     changed = [int(r[0]) for r in store.con.execute(

@@ -18,7 +18,7 @@ import json
 from typing import Any
 
 from changedet import decide
-from changedet.patches import PATCH_STATUSES, PENDING, Patch
+from changedet.patches.model import PATCH_STATUSES, PENDING, Patch
 from mapstore.store import MapStore, StoreError
 from mapstore.versioning import Op, PatchConflict, VersioningConfig, apply_ops, revert, rollback
 

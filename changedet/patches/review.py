@@ -8,7 +8,7 @@ patch's tiles plus a margin, region-frame metres, north up, with a scale bar):
      P(erroneous) a traversal gave the cell), on the cell grid with a colour bar; cells no
      traversal observed are grey;
   3. the drives: every observation of the patch's logs (`observations`) faint, and the fusion of
-     those inside the patch's tiles (`changedet.fuse`, the step `changedet.patches` ran) bold;
+     those inside the patch's tiles (`changedet.patches.fuse`, the step `changedet.patches.build` ran) bold;
   4. the patched map: the prior with the patch's operations applied - retired elements red
      dashed, added ones green, replaced ones old (orange dashed) -> new (blue).
 
@@ -44,9 +44,9 @@ from mpl_toolkits.axes_grid1.anchored_artists import AnchoredSizeBar  # noqa: E4
 from shapely.geometry import LineString, Polygon  # noqa: E402
 from shapely.geometry.base import BaseGeometry  # noqa: E402
 
-from changedet.fuse import FuseConfig, ObservedVector, clip_to_area, fuse  # noqa: E402
-from changedet.patch_lifecycle import list_patches, load_patch  # noqa: E402
-from changedet.patches import Patch  # noqa: E402
+from changedet.patches.fuse import FuseConfig, ObservedVector, clip_to_area, fuse  # noqa: E402
+from changedet.patches.lifecycle import list_patches, load_patch  # noqa: E402
+from changedet.patches.model import Patch  # noqa: E402
 from mapstore import tiles  # noqa: E402
 from mapstore.elements import CLASS_NAMES  # noqa: E402
 from mapstore.store import MapStore  # noqa: E402
@@ -85,10 +85,10 @@ class ReviewConfig:
     op_lw: float = 2.4
     context_alpha: float = 0.45  # untouched prior in the patched-map panel
     crossing_fill_alpha: float = 0.12
-    heat_vmax: float = 1.0  # sum_err / traversals is a mean probability (changedet.evidence): in [0, 1]
+    heat_vmax: float = 1.0  # sum_err / traversals is a mean probability (changedet.evidence.traversal): in [0, 1]
     scale_bar_share: float = 0.25  # the scale bar is the largest 1-2-5 length below this share of the width
     thumb_px: int = 520  # width of the picture in the HTML index (the link opens the full size)
-    fuse: FuseConfig = field(default_factory=FuseConfig)  # = changedet.patches.PatchConfig().fuse
+    fuse: FuseConfig = field(default_factory=FuseConfig)  # = changedet.patches.build.PatchConfig().fuse
     style: ReviewStyle = field(default_factory=ReviewStyle)
 
 

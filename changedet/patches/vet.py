@@ -25,7 +25,7 @@ import numpy as np
 import shapely
 from shapely.geometry import LineString, Point, Polygon
 
-from changedet.patches import Patch, patch_confidence
+from changedet.patches.model import Patch, patch_confidence
 from mapstore import tiles
 from mapstore.elements import MapElement, validate_element
 from mapstore.store import MapStore
@@ -152,7 +152,7 @@ def vet(store: MapStore, patch: Patch, cfg: VetConfig = VetConfig()) -> VetResul
 def vet_patch(store: MapStore, patch: Patch, cfg: VetConfig = VetConfig()) -> Patch:
     """Vet a stored candidate and write the outcome: status, reasons, kept ops (dropped ones go to
     provenance['dropped_ops'])."""
-    from changedet.patch_lifecycle import save_patch
+    from changedet.patches.lifecycle import save_patch
 
     res = vet(store, patch, cfg)
     patch.status = res.status
@@ -170,6 +170,6 @@ def vet_patch(store: MapStore, patch: Patch, cfg: VetConfig = VetConfig()) -> Pa
 
 def vet_candidates(store: MapStore, region: str, cfg: VetConfig = VetConfig()) -> list[Patch]:
     """Vet every candidate patch of a region; returns them with their new status."""
-    from changedet.patch_lifecycle import list_patches
+    from changedet.patches.lifecycle import list_patches
 
     return [vet_patch(store, p, cfg) for p in list_patches(store, region, "candidate")]

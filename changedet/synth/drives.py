@@ -25,7 +25,7 @@ from pyarrow import feather
 from shapely.geometry import LineString, Point
 from shapely.geometry.base import BaseGeometry
 
-from changedet.logs import Poses
+from changedet.frames.logs import Poses
 from mapstore.elements import Lane
 
 NS_PER_S = 1_000_000_000

@@ -7,7 +7,7 @@ processed by one nightly run) most drives pass over the changed streets (round r
 change sites, so each is traversed several times across nights, on different routes) and the
 rest drive random routes, which mostly see unchanged streets. `write_night(scenario, out, k)`
 renders the sensor frames of night k from the TRUE world at the TRUE poses, writes each drive as
-a log folder under `out/` (`changedet.logs.write_log`, reported poses with the configured
+a log folder under `out/` (`changedet.frames.logs.write_log`, reported poses with the configured
 localisation noise) and its ground truth beside it (`write_ground_truth`, `<out>.gt/<log_id>/`);
 `write_truth(scenario, out)` writes the scenario's ground truth into the same `<out>.gt/` tree:
 `scenario.json` (change records, logs per night, the targets of each drive), `true_world.geojson`
@@ -33,7 +33,7 @@ import shapely
 from shapely.geometry import GeometryCollection
 from shapely.geometry.base import BaseGeometry
 
-from changedet.logs import GT_SUFFIX, GroundTruth, LogMeta, Poses, write_ground_truth, write_log
+from changedet.frames.logs import GT_SUFFIX, GroundTruth, LogMeta, Poses, write_ground_truth, write_log
 from changedet.synth.changes import ChangeRecord, apply_world_changes
 from changedet.synth.drives import NS_PER_DAY, NS_PER_S, Drive, DriveConfig, LaneGraph, plan_traversals
 from changedet.synth.lane_edits import lanes_after
@@ -108,7 +108,7 @@ class Scenario:
 
 
 def truth_dir(out: str | Path) -> Path:
-    """The ground-truth tree beside a logs folder: `<out>.gt` (changedet.logs.ground_truth_dir's root)."""
+    """The ground-truth tree beside a logs folder: `<out>.gt` (changedet.frames.logs.ground_truth_dir's root)."""
     out = Path(out).resolve()
     return out.parent / (out.name + GT_SUFFIX)
 
@@ -294,7 +294,7 @@ def simulate(store, region: str, out: str | Path, cfg: SimulateConfig = Simulate
 
 @dataclass
 class TruthChange:
-    """A change record as read back from scenario.json (what `changedet.metrics` needs: `.area`)."""
+    """A change record as read back from scenario.json (what `changedet.bench.metrics` needs: `.area`)."""
 
     change_type: str
     area: BaseGeometry

@@ -1,0 +1,235 @@
+"""`changedet simulate / logs / run / serve / demo`: drive logs and the nightly flow."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+from changedet.cli.app import _quiet_prefect, app, echo_json, fail
+
+
+# ---- simulate, the nightly flow, its schedule, the demo (issues 3 and 7) ----
+
+
+@app.command("simulate")
+def simulate_cmd(db: Path = typer.Option(..., "--db", help="DuckDB store with the region's prior (read only)."),
+                 region: str = typer.Option(..., "--region", help="Region whose stored prior is the old map."),
+                 changes: int = typer.Option(..., "--changes", help="World changes to apply (TbV mix)."),
+                 drives: int = typer.Option(..., "--drives", help="Drive logs over all nights together."),
+                 out: Path = typer.Option(..., "--out", help="Logs folder; ground truth goes beside it (<out>.gt)."),
+                 seed: int = typer.Option(0, "--seed", help="Seed of the whole scenario."),
+                 mix: Optional[str] = typer.Option(None, "--mix", help="Change types and weights, TYPE=WEIGHT,... (e.g. lane_addition=1,delete_crosswalk=2); default: the TbV mix."),
+                 nights: int = typer.Option(1, "--nights", help="Fleet days (one nightly run each)."),
+                 night: Optional[list[int]] = typer.Option(None, "--night", help="Write only this night (repeatable); "
+                                                           "the scenario is the same, so nights can be written later."),
+                 duration: float = typer.Option(30.0, "--duration", help="Seconds per drive (2 frames a second)."),
+                 wait_s: float = typer.Option(10.0, "--wait", help="Seconds to wait while a flow holds the store."),
+                 as_json: bool = typer.Option(False, "--json", help="Machine-readable output.")) -> None:
+    """Apply N real-world changes to the stored map (the true world), write drive logs in it, and the truth beside them."""
+    from rich.progress import Progress
+
+    from changedet.synth.changes import ChangeNotApplicable
+    from changedet.synth.drives import DriveConfig
+    from changedet.synth.mix import parse_mix
+    from changedet.synth.simulate import SimulateConfig, simulate
+    from mapstore.store import MapStore, StoreError
+
+    if duration <= 0:
+        fail(f"--duration must be > 0 seconds, got {duration}")
+    try:
+        cfg = SimulateConfig(n_changes=changes, n_drives=drives, nights=nights, seed=seed,
+                             mix=parse_mix(mix) if mix is not None else None, drive=DriveConfig(duration_s=duration))
+        with MapStore.open(db, read_only=True, wait_s=wait_s) as store, \
+                Progress(disable=as_json, transient=True) as bar:
+            n_logs = drives if not night else None
+            task = bar.add_task("simulating drives", total=n_logs)
+            res = simulate(store, region, out, cfg, nights=night, progress=lambda _: bar.advance(task))
+    except (StoreError, ChangeNotApplicable, ValueError) as e:
+        fail(str(e))
+    info = res.summary()
+    if as_json:
+        echo_json(info)
+        return
+    kinds = ", ".join(c["change_type"] for c in info["changes"]) or "none"
+    typer.echo(f"{region}: {len(info['changes'])} changes ({kinds}); wrote {info['logs']} logs "
+               f"({info['frames']} frames) to {out}; ground truth in {info['ground_truth']}")
+
+
+logs_app = typer.Typer(help="Drive logs: bring real sensor logs into the pipeline's log format.", no_args_is_help=True)
+app.add_typer(logs_app, name="logs")
+LOG_IMPORT_FORMATS = ("av2",)
+
+
+@logs_app.command("import")
+def logs_import_cmd(fmt: str = typer.Argument(..., metavar="FORMAT", help="Sensor log format: av2 (Argoverse 2, TbV)."),
+                    log_dir: Path = typer.Argument(..., help="AV2 log folder: city_SE3_egovehicle.feather, "
+                                                            "sensors/lidar/*.feather (map/ and calibration/ if present)."),
+                    db: Path = typer.Option(..., "--db", help="Store whose region the frames are for (read only)."),
+                    region: str = typer.Option(..., "--region", help="Region of the store (its frame and map extent)."),
+                    out: Path = typer.Option(..., "--out", help="Logs folder to write <log id>/ into (changedet run --logs)."),
+                    rate_hz: float = typer.Option(2.0, "--rate-hz", help="Frame rate: sweeps closer in time than "
+                                                  "1/rate to the last kept one are skipped (pipeline: 2 Hz)."),
+                    city: Optional[str] = typer.Option(None, "--city", help="AV2 city of the poses when the log has "
+                                                       "no map archive (PIT, ATX, DTW, MIA, PAO, WDC)."),
+                    wait_s: float = typer.Option(10.0, "--wait", help="Seconds to wait while a flow holds the store."),
+                    as_json: bool = typer.Option(False, "--json", help="Machine-readable output.")) -> None:
+    """Convert a real sensor log (poses + lidar sweeps) into a drive log the nightly flow ingests."""
+    from rich.progress import Progress
+
+    from changedet.frames.av2_logs import AV2LogConfig, AV2LogError, convert_av2_log, region_extent
+    from mapstore.store import MapStore, StoreError
+
+    if fmt not in LOG_IMPORT_FORMATS:
+        fail(f"unknown log format {fmt!r}; expected one of {', '.join(LOG_IMPORT_FORMATS)}")
+    if rate_hz <= 0:
+        fail(f"--rate-hz must be > 0, got {rate_hz}")
+    if not db.is_file():
+        fail(f"no store at {db} (create it with `changedet init --db {db}` and import the region's map)")
+    try:
+        with MapStore.open(db, read_only=True, wait_s=wait_s) as store:
+            reg = store.get_region(region)
+            extent = region_extent(store, region)
+        with Progress(disable=as_json, transient=True) as bar:
+            task = bar.add_task(f"reading sweeps of {log_dir.name}", total=None)
+            res = convert_av2_log(log_dir, reg, extent, out, AV2LogConfig(rate_hz=rate_hz), city,
+                                  progress=lambda k, n: bar.update(task, completed=k, total=n))
+    except (StoreError, AV2LogError, ValueError) as e:
+        fail(str(e))
+    info = res.summary()
+    if as_json:
+        echo_json(info)
+        return
+    typer.echo(f"{info['log_id']}: {info['frames']} frames from {info['sweeps']} lidar sweeps "
+               f"({info['skipped_by_rate']} skipped at {rate_hz:g} Hz), city {info['city']} -> region {region}; "
+               f"ground raster {'yes' if info['ground_raster'] else 'no (fitted plane)'}; wrote {info['path']}")
+
+
+@app.command("run")
+def run_cmd(db: Path = typer.Option(..., "--db", help="DuckDB store (the flow is its single writer)."),
+            logs: Path = typer.Option(..., "--logs", help="Folder of drive logs; new ones are processed."),
+            runner: str = typer.Option("thread", "--runner", help="Task runner: thread, dask or ray."),
+            workers: Optional[int] = typer.Option(None, "--workers", help="Parallel workers (threads / processes)."),
+            address: Optional[str] = typer.Option(None, "--address", help="Existing Dask scheduler / Ray cluster."),
+            auto_apply: bool = typer.Option(False, "--auto-apply", help="Apply approved patches as map versions."),
+            model: Optional[str] = typer.Option(None, "--model", help="PriorMaskMap checkpoint (default: the shipped "
+                                                "models/weights/priormaskmap_tiny.pt), or pgmapnet[:PATH]: PGMapNet "
+                                                "(default models/weights/pgmapnet_tiny.pt) gives the vectors that "
+                                                "build patches, PACE decisions still from PriorMaskMap."),
+            frames: str = typer.Option("model", "--frames", help="Frame source: model or oracle (simulated logs)."),
+            out: Optional[Path] = typer.Option(None, "--out", help="Report and GeoJSON folder (default data/runs/<time>)."),
+            seed: int = typer.Option(0, "--seed", help="Seed of the oracle's noise."),
+            wait_s: Optional[float] = typer.Option(None, "--wait", help="Seconds to wait while another process "
+                                                   "holds the store (default: fail at once naming the writer)."),
+            verbose: bool = typer.Option(False, "--verbose", help="Show Prefect's own logs."),
+            as_json: bool = typer.Option(False, "--json", help="Print the run report as JSON.")) -> None:
+    """Run the nightly flow once by hand: process new logs, decide, patch, vet (and apply), report."""
+    _quiet_prefect(verbose)
+    from changedet.frames.network import FRAME_SOURCES, FrameSourceError
+    from flows.nightly import run_nightly
+    from flows.runners import RunnerError
+    from mapstore.store import StoreError
+
+    if frames not in FRAME_SOURCES:
+        fail(f"--frames must be one of {', '.join(FRAME_SOURCES)}, got {frames!r}")
+    if not db.is_file():
+        fail(f"no store at {db} (create it with `changedet init --db {db}` and import a map)")
+    try:
+        report = run_nightly(db, logs, runner=runner, workers=workers, address=address, auto_apply=auto_apply,
+                             frames=frames, model=model, out=out, seed=seed, wait_s=wait_s)
+    except (FrameSourceError, RunnerError, StoreError, ValueError) as e:
+        fail(str(e))
+    if as_json:
+        echo_json(report)
+    else:
+        _print_run(report)
+    if report["logs"]["failed"]:
+        fail(f"{report['logs']['failed']} log(s) failed (they are retried on the next run); see "
+             f"{report['run']['report_files'][1]}")
+
+
+def _print_run(report: dict) -> None:
+    lg = report["logs"]
+    typer.echo(f"logs: {lg['new']} new of {lg['found']} - ingested {lg['ingested']}, skipped {lg['skipped']}, "
+               f"quarantined {lg['quarantined']}, failed {lg['failed']} ({lg['frames']} frames, "
+               f"{lg['real_frames']} from real sensor data)")
+    for o in report["log_outcomes"]:
+        if o["status"] in ("quarantined", "failed"):
+            typer.echo(f"  {o['status']} {o['log_id']}: {o['reason']}")
+    for name, reg in report["regions"].items():
+        states = ", ".join(f"{k} {v}" for k, v in sorted(reg["tile_states"].items())) or "none"
+        typer.echo(f"{name}: map version {reg['version_before']} -> {reg['version_after']}; tiles: {states}")
+        for t in reg["changed_tiles"]:
+            typer.echo(f"  changed tile {t['tile_id']}: posterior {t['posterior']}, support {t['support']}")
+        for p in reg["patches"]:
+            ops = p["ops"]
+            typer.echo(f"  patch {p['patch_id']} {p['status']}: +{ops['add']} -{ops['retire']} ~{ops['replace']}, "
+                       f"support {p['support']}; " + "; ".join(p["reasons"])[:200])
+        for e in reg["exports"]:
+            typer.echo(f"  GeoJSON ({e['kind']} tiles, {e['features']} features): {e['path']}")
+    typer.echo(f"report: {report['run']['report_files'][1]} ({report['timings_s']['total']:.1f} s)")
+
+
+@app.command("serve")
+def serve_cmd(db: Path = typer.Option(..., "--db", help="DuckDB store."),
+              logs: Path = typer.Option(..., "--logs", help="Folder of drive logs."),
+              cron: str = typer.Option(..., "--cron", help='Cron schedule, e.g. "0 2 * * *" (02:00 every night).'),
+              timezone: Optional[str] = typer.Option(None, "--timezone", help="IANA time zone of the schedule, "
+                                                     "e.g. Europe/Berlin (default UTC)."),
+              runner: str = typer.Option("thread", "--runner", help="Task runner: thread, dask or ray."),
+              workers: Optional[int] = typer.Option(None, "--workers"),
+              address: Optional[str] = typer.Option(None, "--address", help="Existing Dask scheduler / Ray cluster."),
+              auto_apply: bool = typer.Option(False, "--auto-apply"),
+              frames: str = typer.Option("model", "--frames", help="model or oracle."),
+              model: Optional[Path] = typer.Option(None, "--model", help="Checkpoint (default: the shipped one)."),
+              out: Optional[Path] = typer.Option(None, "--out", help="Report folder of every run (default data/runs/<time>)."),
+              name: str = typer.Option("nightly", "--name", help="Deployment name (nightly/<name>)."),
+              verbose: bool = typer.Option(False, "--verbose", help="Show Prefect's own logs.")) -> None:
+    """Register the nightly deployment with its cron schedule on a standing Prefect server and serve it."""
+    import warnings
+
+    _quiet_prefect(verbose)
+    from changedet.frames.network import FRAME_SOURCES
+    from flows.runners import RunnerError, make_task_runner
+    from flows.serve import NO_SERVER_WARNING, NoServerWarning, api_url, build_deployment, serve
+
+    if frames not in FRAME_SOURCES:
+        fail(f"--frames must be one of {', '.join(FRAME_SOURCES)}, got {frames!r}")
+    try:
+        make_task_runner(runner, workers, address)
+        build_deployment(db, logs, cron, timezone, runner, workers, address, auto_apply, frames, model, out, name)
+    except (RunnerError, ValueError) as e:
+        fail(str(e))
+    url = api_url()
+    if url is None:
+        typer.echo(f"warning: {NO_SERVER_WARNING}", err=True)
+    else:
+        typer.echo(f"serving deployment nightly/{name} on {url}: cron {cron!r} ({timezone or 'UTC'}); Ctrl-C stops",
+                   err=True)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", NoServerWarning)
+        serve(db, logs, cron, timezone, runner, workers, address, auto_apply, frames, model, out, name)
+
+
+@app.command("demo")
+def demo_cmd(out: Optional[Path] = typer.Option(None, "--out", help="Demo folder (default data/demo; replaced)."),
+             frames: Optional[str] = typer.Option(None, "--frames", help="model or oracle (default: model when "
+                                                  "the shipped checkpoint exists)."),
+             model: Optional[Path] = typer.Option(None, "--model", help="Checkpoint (default: the shipped one)."),
+             verbose: bool = typer.Option(False, "--verbose", help="Show Prefect's own logs."),
+             as_json: bool = typer.Option(False, "--json", help="Print the demo's results as JSON at the end.")) -> None:
+    """The built-in demo: Helsinki from OpenStreetMap, real-world changes, several nights of drives, the nightly flow."""
+    _quiet_prefect(verbose)
+    from changedet.bench.demo import run_demo
+    from changedet.frames.network import FRAME_SOURCES, FrameSourceError
+    from flows.nightly import run_nightly
+
+    if frames is not None and frames not in FRAME_SOURCES:
+        fail(f"--frames must be one of {', '.join(FRAME_SOURCES)}, got {frames!r}")
+    try:
+        res = run_demo(run_nightly, out=out, frames=frames, to_stderr=as_json, model=model)
+    except FrameSourceError as e:
+        fail(str(e))
+    if as_json:
+        echo_json(res.to_dict())

@@ -1,0 +1,280 @@
+"""`changedet init / import / export / tiles / sql / store`: the map store and its tiles."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+from changedet.cli.app import _floats4, _table_text, app, echo_json, fail
+
+
+# ---- map store: init / import / export (issue 2) ----
+
+IMPORT_FORMATS = ("av2", "lanelet2", "geojson", "osm", "opendrive")
+NEW_REGION_FRAMES = ("utm", "tmerc")  # --crs choices for a GeoJSON import into a new region
+
+
+
+def _read_source(fmt: str, path: str, region: str, store, crs: Optional[str]):
+    """Run the importer for `fmt` (imported lazily, so one missing importer breaks only its format)."""
+    if fmt == "av2":
+        from mapstore.importers.av2 import read_av2
+
+        return read_av2(path, region)
+    if fmt == "lanelet2":
+        from mapstore.importers.lanelet2 import read_lanelet2
+
+        return read_lanelet2(path, region)
+    if fmt == "osm":
+        from mapstore.importers.osm import read_osm_sd
+
+        return read_osm_sd(path, region)
+    if fmt == "opendrive":
+        from mapstore.importers.opendrive import read_opendrive
+
+        return read_opendrive(path, region)
+    from mapstore.crs import tmerc_region, utm_region_at
+    from mapstore.geojson_io import geojson_centroid, read_geojson
+
+    if any(r.name == region for r in store.regions()):
+        reg = store.get_region(region)
+    elif crs is None:
+        fail(f"region {region!r} does not exist in {store.path}; GeoJSON carries no metric frame, so import into "
+             f"an existing region or pass --crs utm|tmerc to create one at the data's centroid")
+    else:
+        lon, lat = geojson_centroid(path)
+        reg = utm_region_at(region, lon, lat) if crs == "utm" else tmerc_region(region, lon, lat)
+    return read_geojson(path, reg)
+
+
+@app.command("init")
+def init_cmd(db: Path = typer.Option(..., "--db", help="DuckDB store file (created if missing)."),
+             as_json: bool = typer.Option(False, "--json", help="Machine-readable output.")) -> None:
+    """Create (or migrate) a store: the prior map, its versions and the change-detection tables."""
+    from mapstore.store import MapStore, StoreError
+
+    try:
+        with MapStore.open(db) as store:
+            info = {"db": str(db), "schema_version": store.schema_version(),
+                    "regions": [r.name for r in store.regions()]}
+    except StoreError as e:
+        fail(str(e))
+    if as_json:
+        echo_json(info)
+    else:
+        typer.echo(f"store {db}: schema version {info['schema_version']}, {len(info['regions'])} region(s)")
+
+
+@app.command("import")
+def import_cmd(fmt: str = typer.Argument(..., metavar="FORMAT",
+                                         help="Source format: av2, lanelet2, geojson, osm or opendrive."),
+               path: str = typer.Argument(..., help="AV2 log folder or map JSON, Lanelet2 .osm, GeoJSON file, "
+                                                    "an OSM extract (.pbf/.osm or osm:helsinki), "
+                                                    "or an OpenDRIVE .xodr / .xodr.gz."),
+               db: Path = typer.Option(..., "--db", help="DuckDB store file (created if missing)."),
+               region: str = typer.Option(..., "--region", help="Region to import into."),
+               crs: Optional[str] = typer.Option(None, "--crs", help="GeoJSON into a NEW region: its frame, "
+                                                 "utm or tmerc, with the origin at the data's centroid."),
+               as_json: bool = typer.Option(False, "--json", help="Machine-readable output.")) -> None:
+    """Import a map into a region as a new map version (identical content: no new version).
+
+    If the region already exists with another frame than the importer's, the data is reprojected into it."""
+    import dataclasses
+
+    from mapstore.crs import CRSError
+    from mapstore.elements import CLASS_NAMES
+    from mapstore.importers import ImportFormatError, reproject
+    from mapstore.store import MapStore, StoreError
+
+    if fmt not in IMPORT_FORMATS:
+        fail(f"unknown import format {fmt!r}; expected one of {', '.join(IMPORT_FORMATS)}")
+    if crs is not None and crs not in NEW_REGION_FRAMES:
+        fail(f"--crs must be one of {', '.join(NEW_REGION_FRAMES)}, got {crs!r}")
+    from rich.console import Console
+
+    console = Console(stderr=True, quiet=as_json)
+    try:
+        with MapStore.open(db) as store:
+            before = store.current_version(region)
+            with console.status(f"reading {fmt} {path} ..."):
+                result = _read_source(fmt, path, region, store, crs)
+            existing = {r.name: r for r in store.regions()}.get(region)
+            reprojected = existing is not None and existing != dataclasses.replace(result.region, name=region)
+            if reprojected:
+                result = reproject(result, existing)
+            with console.status(f"writing {len(result.elements)} elements to {db} ..."):
+                version = store.import_result(result, region=region)
+            counts = {name: 0 for name in CLASS_NAMES}
+            for el in result.elements:
+                counts[CLASS_NAMES[el.cls]] += 1
+            totals = store.class_counts(region)
+    except ModuleNotFoundError as e:
+        fail(f"the {fmt} importer is not available ({e})")
+    except (ImportFormatError, StoreError, CRSError, FileNotFoundError) as e:
+        fail(str(e))
+    info = {"region": region, "format": fmt, "source": result.source, "version": version,
+            "new_version": version != before, "reprojected": reprojected, "imported": counts,
+            "lanes": len(result.lanes), "sd_roads": len(result.sd_roads), "store": totals}
+    if as_json:
+        echo_json(info)
+        return
+    what = ", ".join(f"{n} {c}" for c, n in counts.items())
+    extra = "".join(f", {n} {k}" for k, n in (("lanes", len(result.lanes)), ("SD roads", len(result.sd_roads))) if n)
+    state = f"version {version}" if version != before else f"unchanged at version {version} (identical content)"
+    typer.echo(f"{region}: imported {what}{extra} from {result.source or path}; {state}")
+
+
+@app.command("export")
+def export_cmd(out: Path = typer.Argument(..., help="Output GeoJSON file."),
+               db: Path = typer.Option(..., "--db", help="DuckDB store file."),
+               region: str = typer.Option(..., "--region", help="Region to export."),
+               version: Optional[int] = typer.Option(None, "--version", help="Map version (default: current)."),
+               bbox: Optional[str] = typer.Option(None, "--bbox", help="XMIN,YMIN,XMAX,YMAX in region metres."),
+               wgs84_bbox: Optional[str] = typer.Option(None, "--wgs84-bbox", help="LON_MIN,LAT_MIN,LON_MAX,LAT_MAX."),
+               tiles: Optional[str] = typer.Option(None, "--tiles", help="Comma-separated tile ids."),
+               wait_s: float = typer.Option(10.0, "--wait", help="Seconds to wait while a flow holds the store."),
+               as_json: bool = typer.Option(False, "--json", help="Machine-readable output.")) -> None:
+    """Export a region's map (RFC 7946 GeoJSON, WGS84) at a version, optionally for a bbox or tiles."""
+    from mapstore.geojson_io import export_geojson
+    from mapstore.store import MapStore, StoreError
+
+    box = _floats4(bbox, "--bbox")
+    wbox = _floats4(wgs84_bbox, "--wgs84-bbox")
+    try:
+        tile_ids = None if tiles is None else [int(t) for t in tiles.split(",") if t.strip()]
+    except ValueError:
+        fail(f"--tiles needs comma-separated integer tile ids, got {tiles!r}")
+    try:
+        with MapStore.open(db, read_only=True, wait_s=wait_s) as store:
+            n = export_geojson(store, region, out, version=version, bbox=box, tiles=tile_ids, wgs84_bbox=wbox)
+            v = store.current_version(region) if version is None else version
+    except (StoreError, ValueError) as e:
+        fail(str(e))
+    if as_json:
+        echo_json({"region": region, "version": v, "features": n, "out": str(out)})
+    else:
+        typer.echo(f"wrote {n} features of {region} version {v} to {out}")
+
+
+
+
+# ---- tiles, read-only SQL, patches (issue 6: patches / vetting / versions / views) ----
+
+
+@app.command("tiles")
+def tiles_cmd(db: Path = typer.Option(..., "--db", help="DuckDB store file."),
+              region: Optional[str] = typer.Option(None, "--region", help="Only this region."),
+              state: Optional[str] = typer.Option(None, "--state", help="unchanged, suspect, changed or patched."),
+              wait_s: float = typer.Option(10.0, "--wait", help="Seconds to wait while a flow holds the store."),
+              max_rows: int = typer.Option(200, "--max-rows", help="Rows shown in the table (all with --json)."),
+              as_json: bool = typer.Option(False, "--json", help="Machine-readable output.")) -> None:
+    """Tiles with a decision state: posterior, support, last seen, bounds (region metres and WGS84)."""
+    from mapstore.tiles import wgs84_bounds
+    from changedet.cli.sqlshell import lock_down
+    from mapstore.store import MapStore, StoreError
+
+    states = ("unchanged", "suspect", "changed", "patched")
+    if state is not None and state not in states:
+        fail(f"--state must be one of {', '.join(states)}, got {state!r}")
+    try:
+        with MapStore.open(db, read_only=True, wait_s=wait_s) as store:
+            if region is not None:
+                store.get_region(region)
+            lock_down(store.con)
+            where = [c for c, v in (("region = ?", region), ("state = ?", state)) if v is not None]
+            cur = store.con.execute("SELECT region, tile_id, tx, ty, state, posterior, support, last_seen, xmin, ymin, "
+                                    "xmax, ymax, lon_min, lat_min, lon_max, lat_max FROM tile_overview"
+                                    + (" WHERE " + " AND ".join(where) if where else "") + " ORDER BY region, tile_id",
+                                    [v for v in (region, state) if v is not None])
+            cols = [d[0] for d in cur.description]
+            recs = [dict(zip(cols, r)) for r in cur.fetchall()]
+            regions = {r.name: r for r in store.regions()}
+    except StoreError as e:
+        fail(str(e))
+    for name in {r["region"] for r in recs if r["lon_min"] is None}:  # not yet filled by a writer: compute here
+        todo = [r for r in recs if r["region"] == name and r["lon_min"] is None]
+        if name in regions:
+            for r, b in zip(todo, wgs84_bounds(regions[name], [r["tile_id"] for r in todo])):
+                r["lon_min"], r["lat_min"], r["lon_max"], r["lat_max"] = (float(v) for v in b)
+    if as_json:
+        echo_json(recs)
+        return
+    show = ["region", "tile_id", "tx", "ty", "state", "posterior", "support", "last_seen", "xmin", "ymin",
+            "lon_min", "lat_min", "lon_max", "lat_max"]
+    typer.echo(_table_text(show, [tuple(r[c] for c in show) for r in recs], max_rows))
+
+
+@app.command("sql")
+def sql_cmd(query: Optional[str] = typer.Argument(None, help="One SELECT statement (views: "
+                                                            "tile_overview, changed_tiles, tile_evidence_summary, "
+                                                            "pending_patches, element_history)."),
+            db: Path = typer.Option(..., "--db", help="DuckDB store file (opened read-only)."),
+            named: Optional[str] = typer.Option(None, "--named", help="Run a named query of sql/queries instead "
+                                                "(e.g. tiles_changed_since, patches_awaiting_review)."),
+            param: list[str] = typer.Option([], "--param", help="Value for the next ? / $n placeholder "
+                                            "(repeatable; numbers are passed as numbers)."),
+            wait_s: float = typer.Option(10.0, "--wait", help="Seconds to wait while a flow holds the store."),
+            max_rows: int = typer.Option(200, "--max-rows", help="Rows shown in the table (all with --json)."),
+            as_json: bool = typer.Option(False, "--json", help="Rows as a JSON list of objects.")) -> None:
+    """Run a read-only SELECT on the store (writes, ATTACH, COPY, INSTALL/LOAD and file access are refused)."""
+    import sql as sql_files
+    from changedet.cli.sqlshell import QueryRefused, run_query
+    from mapstore.store import StoreError
+
+    if (query is None) == (named is None):
+        fail("give either a SELECT query or --named NAME "
+             f"(named queries: {', '.join(n for n in sql_files.query_names() if not n.startswith('evidence_'))})")
+    if named is not None:
+        try:
+            query = sql_files.query(named)
+        except (FileNotFoundError, ValueError) as e:
+            fail(str(e))
+
+    def num(v: str):
+        for t in (int, float):
+            try:
+                return t(v)
+            except ValueError:
+                pass
+        return v
+
+    try:
+        res = run_query(db, query, [num(p) for p in param], wait_s=wait_s)
+    except (QueryRefused, StoreError) as e:
+        fail(str(e))
+    if as_json:
+        echo_json(res.records())
+    else:
+        typer.echo(_table_text(res.columns, res.rows, max_rows))
+
+
+
+
+
+# ---- store maintenance: content checksum (issue 9: reliability) ----
+
+store_app = typer.Typer(help="Store maintenance: content checksum.", no_args_is_help=True)
+app.add_typer(store_app, name="store")
+
+
+@store_app.command("checksum")
+def store_checksum_cmd(db: Path = typer.Option(..., "--db", help="DuckDB store file (opened read-only)."),
+                       wait_s: Optional[float] = typer.Option(None, "--wait", help="Seconds to wait while a flow "
+                                                              "holds the store (default 10)."),
+                       as_json: bool = typer.Option(False, "--json", help="Digest and per-table rows/digests.")
+                       ) -> None:
+    """Content checksum over every table (order-independent; ingested_at/created_at/updated_at/applied_at left out)."""
+    from mapstore.checksum import store_checksum
+    from mapstore.store import MapStore, StoreError
+
+    try:
+        with MapStore.open(db, read_only=True, wait_s=wait_s) as store:
+            cs = store_checksum(store.con)
+    except StoreError as e:
+        fail(str(e))
+    if as_json:
+        echo_json({"db": str(db), **cs.to_dict()})
+    else:
+        typer.echo(cs.digest)

@@ -1,0 +1,38 @@
+"""Frame sources by name: what `changedet run --frames model|oracle [--model ...]` hands the flow."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from changedet.frames.network import (
+    DEFAULT_CHECKPOINT,
+    FRAME_SOURCES,
+    FrameSource,
+    ModelFrameSource,
+    OracleFrameSource,
+)
+from changedet.frames.pg_source import PGFrameSource, parse_pg_spec
+
+
+def make_source(kind: str, checkpoint: str | Path | None = None, seed: int = 0) -> FrameSource:
+    """A frame source by name: "model" or "oracle".
+
+    For "model", `checkpoint` is a PriorMaskMap checkpoint (default the shipped one), or "pgmapnet" /
+    "pgmapnet:PATH": the shipped PriorMaskMap for PACE and PGMapNet (default models/weights/pgmapnet_tiny.pt)
+    for the vectors (changedet.frames.pg_source.PGFrameSource)."""
+    pg = parse_pg_spec(checkpoint)
+    if kind == "model":
+        return PGFrameSource(pg) if pg is not None else ModelFrameSource(checkpoint)
+    if kind == "oracle":
+        if pg is not None:
+            raise ValueError(f"--model {checkpoint}: PGMapNet vectors need the model frame source (--frames model)")
+        return OracleFrameSource(seed=seed)
+    raise ValueError(f"unknown frame source {kind!r}; expected one of {', '.join(FRAME_SOURCES)}")
+
+
+def default_source_kind() -> str:
+    """"model" when the shipped checkpoint exists, else "oracle" (the demo's fallback)."""
+    return "model" if DEFAULT_CHECKPOINT.is_file() else "oracle"
+
+
+__all__ = ["default_source_kind", "make_source"]

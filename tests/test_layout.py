@@ -1,0 +1,105 @@
+"""The package layout follows the flow (issue 17): no import circles, and imports only point down the flow
+`cli -> night -> patches -> decide -> evidence -> frames -> models / mapstore` (../shared/DESIGN.md)."""
+
+from __future__ import annotations
+
+import ast
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+PKG = ROOT / "changedet"
+# the floor of each part of changedet (higher may import lower); synth, bench and training sit beside the flow
+FLOORS = {"paths": 0, "frames": 1, "evidence": 2, "decide": 3, "patches": 4, "night": 5, "cli": 6}
+BESIDE = ("synth", "bench", "training")
+# what a stage may still take from beside the flow: frames reads real-sensor and SD-map input code that lives
+# with the scenario engine (the AV2 lidar adapter and pose table, the SD-map derivation and PGMapNet's input
+# rasters), because training renders the same inputs (docs/decisions.md, "Layout")
+ALLOWED_BESIDE = {("frames.av2_logs", "synth.av2_lidar"), ("frames.av2_logs", "synth.drives"),
+                  ("frames.pg_source", "synth.pg_inputs"), ("frames.pg_source", "synth.sdmap")}
+
+
+def _module_name(path: Path) -> str:
+    rel = path.relative_to(PKG).with_suffix("")
+    parts = [p for p in rel.parts if p != "__init__"]
+    return ".".join(parts)
+
+
+def _imports(path: Path) -> set[str]:
+    """changedet modules a file imports (at the top or inside functions), as names below `changedet.`."""
+    out = set()
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.ImportFrom) and node.module and node.module.split(".")[0] == "changedet":
+            mod = node.module.removeprefix("changedet").lstrip(".")
+            for a in node.names:  # `from changedet.frames import logs` imports the module frames.logs
+                sub = f"{mod}.{a.name}" if mod else a.name
+                out.add(sub if (PKG / sub.replace(".", "/")).with_suffix(".py").exists()
+                        or (PKG / sub.replace(".", "/")).is_dir() else mod)
+        elif isinstance(node, ast.Import):
+            out |= {a.name.removeprefix("changedet.") for a in node.names if a.name.startswith("changedet.")}
+    return {m for m in out if m}
+
+
+def _graph() -> dict[str, set[str]]:
+    return {_module_name(p): _imports(p) - {_module_name(p)} for p in PKG.rglob("*.py")}
+
+
+def _part(mod: str) -> str:
+    return mod.split(".")[0]
+
+
+def test_no_import_circles():
+    graph = _graph()
+    state: dict[str, int] = {}
+    stack: list[str] = []
+
+    def visit(m: str) -> None:
+        state[m] = 1
+        stack.append(m)
+        for d in sorted(graph.get(m, ())):
+            if d not in graph:
+                continue  # a package's __init__-less name or a module outside changedet
+            if state.get(d) == 1:
+                cycle = stack[stack.index(d):] + [d]
+                raise AssertionError("import circle: " + " -> ".join(cycle))
+            if d not in state:
+                visit(d)
+        stack.pop()
+        state[m] = 2
+
+    for m in sorted(graph):
+        if m not in state:
+            visit(m)
+
+
+def test_imports_point_down_the_flow():
+    bad = []
+    for mod, deps in sorted(_graph().items()):
+        part = _part(mod)
+        if part in BESIDE or part not in FLOORS:
+            continue
+        for d in sorted(deps):
+            dp = _part(d)
+            if dp in BESIDE:
+                if part != "cli" and (mod, d) not in ALLOWED_BESIDE:  # the command line wraps them all
+                    bad.append(f"{mod} imports {d} (beside the flow)")
+            elif dp in FLOORS and FLOORS[dp] > FLOORS[part]:
+                bad.append(f"{mod} imports {d} (up the flow)")
+    assert not bad, "\n".join(bad)
+
+
+def test_models_and_mapstore_import_no_pipeline():
+    for pkg in ("models", "mapstore"):
+        for p in (ROOT / pkg).rglob("*.py"):
+            for node in ast.walk(ast.parse(p.read_text())):
+                names = ([node.module or ""] if isinstance(node, ast.ImportFrom)
+                         else [a.name for a in node.names] if isinstance(node, ast.Import) else [])
+                assert not any(n.split(".")[0] in ("changedet", "flows") for n in names), f"{p} imports {names}"
+
+
+def test_the_cli_imports_cleanly_in_a_fresh_interpreter():
+    res = subprocess.run([sys.executable, "-c", "import changedet.cli; print(len(changedet.cli.app.registered_commands))"],
+                         cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert res.returncode == 0, res.stderr
+    assert int(res.stdout.strip()) >= 10
