@@ -101,3 +101,19 @@ def tiles_for_bbox(xmin: float, ymin: float, xmax: float, ymax: float) -> np.nda
     tys = np.arange(int(ty0), int(ty1) + 1, dtype=np.int64)
     gx, gy = np.meshgrid(txs, tys, indexing="ij")
     return np.sort(tile_id(gx.ravel(), gy.ravel()))
+
+
+WGS84_EDGE_SAMPLES = 5  # points per tile edge: a 50 m edge bends by far less than 1e-9 deg in UTM
+
+
+def wgs84_bounds(region, tile_ids: list[int]) -> np.ndarray:
+    """(T, 4) lon_min, lat_min, lon_max, lat_max of tiles, from points along their edges."""
+    xmin, ymin, xmax, ymax = tile_bounds(np.asarray(tile_ids, dtype=np.int64))  # (T,) each
+    t = np.linspace(0.0, 1.0, WGS84_EDGE_SAMPLES)  # (S,)
+    xs = np.concatenate([xmin[:, None] + (xmax - xmin)[:, None] * t, np.repeat(xmax[:, None], len(t), 1),
+                         xmin[:, None] + (xmax - xmin)[:, None] * t, np.repeat(xmin[:, None], len(t), 1)], axis=1)
+    ys = np.concatenate([np.repeat(ymin[:, None], len(t), 1), ymin[:, None] + (ymax - ymin)[:, None] * t,
+                         np.repeat(ymax[:, None], len(t), 1), ymin[:, None] + (ymax - ymin)[:, None] * t], axis=1)
+    lon, lat = region.to_wgs84(xs.ravel(), ys.ravel())
+    lon, lat = lon.reshape(xs.shape), lat.reshape(xs.shape)  # (T, 4S)
+    return np.stack([lon.min(1), lat.min(1), lon.max(1), lat.max(1)], axis=1)

@@ -50,7 +50,7 @@ OP_KINDS = ("add", "retire", "replace")
 class VersioningConfig:
     duplicate_tol_m: float = 0.5  # a re-based add whose geometry lies within this Hausdorff distance of an
     #                               element added after the patch's base is a duplicate (half the 1 m
-    #                               merge tolerance of changedet.evidence: two fusions of the same paint)
+    #                               merge tolerance of changedet.evidence.traversal: two fusions of the same paint)
 
 
 class PatchConflict(StoreError):

@@ -151,7 +151,7 @@ def read_checkpoint(path: Path | str, map_location: str = "cpu") -> dict:
 
 def load_weights(path: Path | str, map_location: str = "cpu") -> tuple[dict, ModelConfig, dict]:
     """-> (state_dict, ModelConfig, meta) of a PriorMaskMap-family checkpoint written by save_weights (or a
-    resume file); ValueError for a PGMapNet checkpoint (load those with changedet.model_zoo.load_network)."""
+    resume file); ValueError for a PGMapNet checkpoint (load those with changedet.frames.model_zoo.load_network)."""
     ck = read_checkpoint(path, map_location)
     meta = ck.get("meta", {})
     if meta.get("family") == "pgmapnet":
