@@ -6,12 +6,23 @@ Inputs (dict of tensors, batch B; same batch dict as PriorMaskMap plus):
   sensor (B, C_s, 200, 100); sd_raster (B, 1, 200, 100) SD road centrelines in the ego frame (use_sd);
   memory_raster (B, 3, 200, 100) earlier predictions, zeros when none (use_global_memory);
   optional prev_bev (B, C, h, w) (the "bev" output of the previous frame) and ego_motion (B, 3) =
-  (dx m, dy m, dyaw rad), the current ego pose in the previous ego frame (use_temporal).
+  (dx m, dy m, dyaw rad), the current ego pose in the previous ego frame (use_temporal);
+  with use_anchors: anchor_pts (B, A, P, 2) normalised, anchor_cls (B, A) long, anchor_valid (B, A) bool
+  (changedet.synth.sd_anchors: memory vectors first, then SD candidates); a batch without them, or
+  with no valid slot, runs every query free.
 Outputs (dict):
   pred_logits (B, Q, 3); pred_pts (B, Q, P, 2) normalised (BEVGrid.normalize of cfg.grid());
   mask_logits (B, Q, h, w) prior instance masks; seg_logits (B, 3, 200, 100) semantic mask from M_U;
   m_sd (B, C, h, w) or None; bev (B, C, h, w) BEV features for the next frame's temporal fusion;
   aux: list of {pred_logits, pred_pts} of the earlier decoder layers; one2many: None.
+
+Anchored queries (ours, use_anchors; PriorMaskMap's `_anchors`): query i < min(A, num_anchors, Q) with a
+valid anchor starts at it - its reference points are the anchor's points (MapDecoder ref_init / ref_mask),
+a learned projection of an anchor token (the decoder's value map sampled along the anchor's points and
+averaged, plus a learned embedding of its class) is added to its instance query, and its class logits get
+a learned bonus for the anchor's class (cls_bias, starting so that it scores anchor_cls_logit). The
+remaining queries stay free. Untrained, an anchored query's points are its anchor's (the regression heads
+start at zero).
 
 Multi-point SSM decoder layer (paper Eq. 1-3), per map point (q, p) with reference r_qp:
   Eq. 1  offsets d_qpk = Linear(x_qp + pos_qp), K per point, in BEV feature cells;
@@ -188,6 +199,44 @@ class PGMapNet(nn.Module):
         self.seg_head = nn.Conv2d(c, cfg.num_classes, 1)
         self.inst_queries = nn.Embedding(cfg.num_queries, c)
         self.decoder = SSMMapDecoder(cfg) if cfg.use_ssm_decoder else MapDecoder(base)
+        self.anchor_proj = self.anchor_cls_emb = self.anchor_cls_gain = None
+        if cfg.use_anchors:
+            self.anchor_cls_emb = nn.Embedding(cfg.num_classes, c)  # the anchor's class, part of its token
+            self.anchor_proj = nn.Linear(c, c)  # anchor token -> query embedding
+            # logit bonus for the anchor's class: starts so that an anchored query scores anchor_cls_logit
+            start = cfg.anchor_cls_logit + math.log((1.0 - cfg.cls_prior_prob) / cfg.cls_prior_prob)
+            self.anchor_cls_gain = nn.Parameter(torch.tensor(float(start)))
+
+    def _anchors(self, queries: torch.Tensor, value: torch.Tensor, batch: dict) -> dict:
+        """Anchored queries (module doc): queries (B, Q, C), value (B, C, h, w) the decoder's value map
+        -> {queries (B, Q, C), ref_init (B, Q, P, 2), ref_mask (B, Q) bool, cls_bias (B, Q, K)};
+        {queries} alone when the batch has no anchors."""
+        cfg = self.cfg
+        if batch.get("anchor_pts") is None:
+            return {"queries": queries}
+        pts = batch["anchor_pts"].to(queries.dtype)  # (B, A, P, 2)
+        if pts.dim() != 4 or pts.shape[0] != queries.shape[0] or pts.shape[2:] != (cfg.num_points, 2):
+            raise ValueError(f"anchor_pts must be (B, A, {cfg.num_points}, 2), got {tuple(pts.shape)}")
+        b, a = pts.shape[:2]
+        cls, valid = batch["anchor_cls"].long(), batch["anchor_valid"].bool()  # (B, A), (B, A)
+        if cls.shape != (b, a) or valid.shape != (b, a):
+            raise ValueError(f"anchor_cls and anchor_valid must be {(b, a)}, got {tuple(cls.shape)}, {tuple(valid.shape)}")
+        q, c = queries.shape[1:]
+        n = min(a, cfg.num_anchors, q)
+        pts, cls, valid = pts[:, :n], cls[:, :n].clamp(0, cfg.num_classes - 1), valid[:, :n]
+        vmask = valid[..., None].to(queries.dtype)  # (B, n, 1)
+        sampled = F.grid_sample(value, normalised_to_grid(pts), mode="bilinear", padding_mode="zeros",
+                                align_corners=False)  # (B, C, n, P)
+        token = sampled.mean(dim=3).transpose(1, 2) + self.anchor_cls_emb(cls)  # (B, n, C)
+        extra = queries.new_zeros((b, q - n, c))
+        queries = queries + torch.cat([self.anchor_proj(token) * vmask, extra], dim=1)  # (B, Q, C)
+        ref_init = pts.new_zeros((b, q, cfg.num_points, 2))
+        ref_init[:, :n] = pts
+        ref_mask = torch.zeros((b, q), dtype=torch.bool, device=pts.device)
+        ref_mask[:, :n] = valid
+        cls_bias = queries.new_zeros((b, q, cfg.num_classes))
+        cls_bias[:, :n] = self.anchor_cls_gain * F.one_hot(cls, cfg.num_classes).to(queries.dtype) * vmask
+        return {"queries": queries, "ref_init": ref_init, "ref_mask": ref_mask, "cls_bias": cls_bias}
 
     def _raster(self, batch: dict, key: str, channels: int, ref: torch.Tensor) -> torch.Tensor:
         if batch.get(key) is None:
@@ -227,7 +276,10 @@ class PGMapNet(nn.Module):
             self.seg_head(m_u), size=(cfg.bev_rows, cfg.bev_cols), mode="bilinear", align_corners=False
         )  # (B, 3, H, W)
         queries = self.inst_queries.weight[None].expand(b, -1, -1) + inst_emb  # (B, Q, C)
-        layers = self.decoder(queries, f_bev + m_u, None)
+        value = f_bev + m_u  # (B, C, h, w) the decoder's value map
+        anchors = self._anchors(queries, value, batch) if cfg.use_anchors else {"queries": queries}
+        layers = self.decoder(anchors["queries"], value, None, anchors.get("ref_init"), anchors.get("ref_mask"),
+                              anchors.get("cls_bias"))
         one = [{"pred_logits": lg, "pred_pts": p} for lg, p in layers]
         out.update(one[-1])
         out["aux"] = one[:-1]

@@ -14,6 +14,12 @@ Ablation flags (paper Table 2): use_sd (SD-map fusion), use_global_memory (map m
 use_ssm_decoder (multi-point SSM decoder; off = the MapTRv2-style attention decoder of
 models/decoder.py), use_temporal (ConvGRU over the ego-motion-warped previous BEV).
 
+Anchored queries (ours, beyond the paper; docs/pgmapnet.md): with use_anchors, query i < num_anchors
+starts at anchor i of the batch (SD roads offset into candidate boundaries / dividers, and the map
+memory's vectors; changedet.synth.sd_anchors), as PriorMaskMap's queries start at its prior instances.
+The field defaults to False, so a checkpoint written before it (its model_config has no use_anchors)
+loads as the paper's free-query network; `tiny()` and `paper()` switch it on for new trainings.
+
 `base()` gives the models.config.ModelConfig that the shared pieces (BEV encoder, attention
 decoder, matcher helpers) are built from, so PGMapNet and PriorMaskMap share their code.
 """
@@ -39,6 +45,8 @@ class PGMapNetConfig:
     use_global_memory: bool = True  # paper: global map memory raster fused into M_U
     use_ssm_decoder: bool = True  # paper: multi-point SSM decoder (off: MapTRv2 attention decoder)
     use_temporal: bool = False  # StreamMapNet/GlobalMapNet base: GRU over warped previous BEV (off in tiny: CPU)
+    use_anchors: bool = False  # ours: queries start at SD / memory anchors (False: the paper's free queries,
+    #                            and every checkpoint written before this field; tiny() / paper() set True)
 
     # --- range and grid ---------------------------------------------------------------------
     range_name: str = "60x30"  # one of RANGES
@@ -76,6 +84,12 @@ class PGMapNetConfig:
     point_conv_kernel: int = 3  # ours: kernel of the two 1D convs along an instance's points (Eq. 3)
     dropout: float = 0.0  # ours (MapTR 0.1): no dropout so that tiny overfits cleanly
     cls_prior_prob: float = 0.01  # RetinaNet/MapTR focal classifier bias init
+
+    # --- anchored queries (ours, use_anchors; as PriorMaskMap's anchor_queries) ------------------
+    num_anchors: int = 40  # ours: the first 40 of the 50 queries start at anchors (at most num_queries);
+    #                        the other 10 stay free for what neither the memory nor the SD map has
+    anchor_cls_logit: float = 0.0  # ours (PriorMaskMap's value): initial logit of an anchored query for its
+    #                                anchor's class (score 0.5)
 
     # --- Mamba-2 block (state-space duality) ---------------------------------------------------
     ssm_d_state: int = 64  # paper / Mamba-2 default: state size N = 64
@@ -116,6 +130,8 @@ class PGMapNetConfig:
             raise ValueError("PGMapNetConfig.embed_dim must be divisible by num_heads, sd_heads and 4")
         if self.sd_attn_down < 0 or (self.bev_stride == 1 and self.sd_attn_down == 0):
             raise ValueError("PGMapNetConfig: the SD CNN needs at least one stride-2 conv (bev_stride > 1 or sd_attn_down > 0)")
+        if self.num_anchors < 0:
+            raise ValueError(f"PGMapNetConfig.num_anchors must be >= 0, got {self.num_anchors}")
         if self.point_conv_kernel % 2 == 0:
             raise ValueError(f"PGMapNetConfig.point_conv_kernel must be odd, got {self.point_conv_kernel}")
         self.base()  # ModelConfig validates the shared sizes (stride, grid divisibility)
@@ -169,14 +185,15 @@ class PGMapNetConfig:
 
 
 def tiny(range_name: str = "60x30") -> PGMapNetConfig:
-    """CPU config: 64 channels, 50x25 BEV features, 2 decoder layers, 50 queries x 20 points."""
-    return PGMapNetConfig(range_name=range_name)
+    """CPU config: 64 channels, 50x25 BEV features, 2 decoder layers, 50 queries x 20 points, anchored."""
+    return PGMapNetConfig(range_name=range_name, use_anchors=True)
 
 
 def paper(range_name: str = "60x30") -> PGMapNetConfig:
     """Paper widths: 256 channels, 8 heads, 6 decoder layers, temporal fusion on."""
     return PGMapNetConfig(
         range_name=range_name,
+        use_anchors=True,  # ours (see the module doc)
         use_temporal=True,  # paper builds on StreamMapNet's temporal fusion
         embed_dim=256,  # MapTR _dim_
         stem_channels=32,  # ours

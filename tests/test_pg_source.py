@@ -107,11 +107,13 @@ def test_frames_pace_from_priormaskmap_vectors_from_pgmapnet(world):
         f.validate(f"frame {k}")
         assert np.array_equal(f.pace_probs, b.pace_probs) and np.array_equal(f.beta, b.beta)  # decisions: PMM
         assert np.array_equal(f.observed, b.observed) and np.array_equal(f.prior_occupied, b.prior_occupied)
-        # vectors: PGMapNet on the same sensor frame and the context's rasters
+        # vectors: PGMapNet on the same sensor frame and the context's rasters and anchors
         pose = log.poses.pose(k)
         batch = {"sensor": torch.from_numpy(log.frame(k)[None]),
                  "sd_raster": torch.from_numpy(snap.context.sd_raster(pose, grid)[None]),
                  "memory_raster": torch.from_numpy(snap.context.memory_raster(pose, grid)[None])}
+        anchors = snap.context.anchors(pose, grid, pg.cfg.num_anchors, pg.cfg.num_points)
+        batch.update({key: torch.from_numpy(v[None]) for key, v in anchors.items()})
         with torch.inference_mode():
             want = postprocess(pg(batch), 0.0, grid)[0]
         assert len(f.vectors) == len(want) == PG_SMALL.num_queries  # top-Q (query, class) pairs

@@ -17,6 +17,10 @@ network's own grid (`changedet.frames.model_zoo.network_grid`) from the region's
   store's ``observations`` (one local map per ingested drive log) around the pose, in the ego frame,
   drawn one channel per class as the training simulation draws them
   (`changedet.synth.pg_inputs.simulated_memory`). Zeros where nothing was observed yet.
+* anchors, for an anchored PGMapNet (``use_anchors``): ``anchor_pts (A, P, 2)``, ``anchor_cls (A,)``,
+  ``anchor_valid (A,)`` with A = the network's ``num_anchors``: the same observations around the pose as
+  vectors first, then the SD roads (the store's or the derived ones) offset into candidate boundaries
+  and dividers (`changedet.synth.sd_anchors`), as the training data makes them.
 
 `RegionContext` is read once per region by `changedet.frames.snapshot.PriorSnapshot.from_store` (the flow is the
 store's single writer, so workers cannot open the store themselves) and travels to the workers inside
@@ -50,7 +54,13 @@ from changedet.frames.network import (
     ModelFrameSource,
 )
 from changedet.paths import ROOT
-from changedet.synth.pg_inputs import PGInputConfig
+from changedet.synth.pg_inputs import (  # the anchor helpers of changedet.synth.sd_anchors, re-exported
+    AnchorConfig,
+    PGInputConfig,
+    anchor_arrays,
+    sd_anchor_elements,
+    window_vectors,
+)
 from changedet.synth.sdmap import NO_OFFSET, SDMapConfig, derive_sd_roads
 from mapstore.elements import DIVIDER, Lane, MapElement, SDRoad
 from mapstore.window import WindowIndex
@@ -70,6 +80,7 @@ class PGSourceConfig:
     sd_derive: SDMapConfig = NO_OFFSET  # HD-only regions: derived SD roads without the GPS-error augmentation
     memory_min_score: float = 0.0  # observations scoring lower stay out of the memory (0: all of them;
     #                                the local map already keeps only tracks seen in >= 2 key frames)
+    anchors: AnchorConfig = PGInputConfig().anchors  # SD anchors made as in training (lane width, pieces)
 
 
 def parse_pg_spec(value: str | Path | None) -> Path | None:
@@ -135,12 +146,17 @@ class RegionContext:
             return self._roads
 
     def _index(self, what: str, grid: BEVGrid) -> WindowIndex | None:
+        """what: 'sd' (road centrelines), 'sd_anchor' (their anchors) or 'memory' (the observations)."""
         key = (what, grid.x_max, grid.y_max)
-        roads = self.roads() if what == "sd" else None
+        roads = self.roads() if what in ("sd", "sd_anchor") else None
         with self._lock:
             if key not in self._indexes:
-                els = ([MapElement(id=r.id, cls=DIVIDER, geom=r.geom) for r in roads] if what == "sd"
-                       else self.observations)
+                if what == "sd":
+                    els = [MapElement(id=r.id, cls=DIVIDER, geom=r.geom) for r in roads]
+                elif what == "sd_anchor":
+                    els = sd_anchor_elements(roads, self.config.anchors)
+                else:
+                    els = self.observations
                 self._indexes[key] = WindowIndex(els, grid.x_max, grid.y_max) if els else None
             return self._indexes[key]
 
@@ -159,6 +175,14 @@ class RegionContext:
         if index is None:
             return np.zeros((3,) + grid.shape, np.float32)
         return rasterize([(v.cls, v.pts) for v in index.query(*pose)], grid).astype(np.float32)
+
+    def anchors(self, pose: tuple[float, float, float], grid: BEVGrid, slots: int, n_points: int) -> dict[str, np.ndarray]:
+        """One frame's anchors (module doc): anchor_pts (slots, n_points, 2) float32 normalised, anchor_cls
+        (slots,) int64, anchor_valid (slots,) bool; the observations first, then the SD candidates."""
+        min_len = self.config.anchors.min_anchor_m
+        memory = window_vectors(self._index("memory", grid), pose, n_points, min_len)
+        sd = window_vectors(self._index("sd_anchor", grid), pose, n_points, min_len)
+        return anchor_arrays(memory, sd, slots, grid, n_points)
 
     def __getstate__(self) -> dict:
         return {"region": self.region, "sd_roads": self.sd_roads, "lanes": self.lanes,
@@ -266,6 +290,10 @@ class PGFrameSource(ModelFrameSource):
         mem = np.stack([context.memory_raster(p, grid) for p in poses])  # (B, 3, H, W)
         batch = {"sensor": sensor, "sd_raster": torch.from_numpy(sd).to(self.device),
                  "memory_raster": torch.from_numpy(mem).to(self.device)}
+        if model.cfg.use_anchors:
+            per = [context.anchors(p, grid, model.cfg.num_anchors, model.cfg.num_points) for p in poses]
+            for k in per[0] if per else ():
+                batch[k] = torch.from_numpy(np.stack([a[k] for a in per])).to(self.device)  # (B, A, ...)
         thr = self.config.score_threshold
         with torch.inference_mode():
             if not model.cfg.use_temporal:

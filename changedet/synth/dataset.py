@@ -558,9 +558,10 @@ def _to_n_points(p: np.ndarray, n: int) -> np.ndarray:
     return p if len(p) == n else resample_polyline(p, n)
 
 
-# keys that only some samples carry (PGMapNet's sd_raster (1, H, W) and memory_raster (3, H, W),
-# computed at batch time by changedet.synth.pg_inputs); stacked when every sample has them
-OPTIONAL_KEYS: tuple[str, ...] = ("sd_raster", "memory_raster")
+# keys that only some samples carry (PGMapNet's sd_raster (1, H, W), memory_raster (3, H, W) and its anchors
+# anchor_pts (A, P, 2), anchor_cls (A,), anchor_valid (A,), computed at batch time by changedet.synth.pg_inputs);
+# stacked when every sample has them
+OPTIONAL_KEYS: tuple[str, ...] = ("sd_raster", "memory_raster", "anchor_pts", "anchor_cls", "anchor_valid")
 
 
 def collate(samples: list[dict]) -> dict:

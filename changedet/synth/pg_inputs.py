@@ -1,6 +1,7 @@
-"""PGMapNet's extra batch inputs: the SD-map raster and the global-map-memory raster, made at batch time.
+"""PGMapNet's extra batch inputs: the SD-map raster, the global-map-memory raster and the query anchors,
+made at batch time.
 
-PGMapNet reads two rasters beside the sensor frame (models/pgmapnet.py):
+PGMapNet reads two rasters beside the sensor frame (models/pgmapnet.py), and the anchored one its anchors:
 
 * ``sd_raster (1, H, W)``: SD road centrelines in the ego frame. For the OSM-generated worlds these
   are the OSM ways the world was generated from (``OSMWorld.sd_roads``); for the worlds with only a
@@ -18,16 +19,23 @@ PGMapNet reads two rasters beside the sensor frame (models/pgmapnet.py):
   small offset (``mem_vector_sigma_m``, prediction noise). Evaluation uses the same simulation,
   seeded per frame (``eval_memory="simulated"``), or none at all (``"none"``).
 
-Both are computed per sample from the cached base frames (poses, world names, true vectors) and
+* ``anchor_pts (A, P, 2)``, ``anchor_cls (A,)``, ``anchor_valid (A,)``: candidate vectors the anchored
+  PGMapNet (``PGMapNetConfig.use_anchors``) starts its first queries at (changedet.synth.sd_anchors):
+  the memory's vectors first (the same degraded vectors the memory raster is drawn from), then the SD
+  roads offset into candidate boundaries and dividers. In training the SD anchors move with the
+  raster's jitter, so both show the same SD error.
+
+All are computed per sample from the cached base frames (poses, world names, true vectors) and
 never stored in the cache, so the cached shards of the running PriorMaskMap training stay valid.
-`PGFrameSet` is a FrameSet whose samples carry both keys; ``collate`` stacks them.
+`PGFrameSet` is a FrameSet whose samples carry these keys; its batches are stacked by `collate_pg`
+(``changedet.synth.dataset.collate`` plus the anchor keys).
 """
 
 from __future__ import annotations
 
 import math
 import zlib
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -39,9 +47,17 @@ from changedet.synth.dataset import (
     DatasetConfig,
     FrameSet,
     build_split,
+    collate,
     load_world,
     procedural_worlds,
     validation_maps,
+)
+from changedet.synth.sd_anchors import (
+    ANCHOR_KEYS,
+    AnchorConfig,
+    anchor_arrays,
+    sd_anchor_elements,
+    window_vectors,
 )
 from changedet.synth.sdmap import SDMapConfig, derive_sd_roads
 from changedet.synth.world import World
@@ -67,6 +83,7 @@ class PGInputConfig:
     mem_rot_deg: float = 1.0  # ours: heading error between traversals, degrees
     mem_vector_sigma_m: float = 0.15  # ours: per-vector prediction error, metres (std per axis)
     eval_memory: str = "simulated"  # memory at evaluation: "simulated" (as above, seeded) or "none"
+    anchors: AnchorConfig = field(default_factory=AnchorConfig)  # SD / memory anchors of the anchored PGMapNet (sd_anchors)
 
     def __post_init__(self) -> None:
         if self.eval_memory not in MEMORY_MODES:
@@ -86,6 +103,7 @@ class SDLayer:
             name: WindowIndex([MapElement(id=r.id, cls=DIVIDER, geom=r.geom) for r in rs], grid.x_max, grid.y_max)
             for name, rs in roads.items() if rs
         }
+        self._anchor_index: dict[tuple[str, AnchorConfig], WindowIndex | None] = {}  # built on first use
 
     @classmethod
     def from_worlds(cls, worlds: Sequence[World], grid: BEVGrid = DEFAULT_GRID, seed: int = 0,
@@ -110,13 +128,26 @@ class SDLayer:
         out[0] = rasterize(vecs, self.grid, thickness=line_px)[DIVIDER]
         return out
 
+    def anchors(self, world: str, pose: Sequence[float], n_points: int,
+                cfg: AnchorConfig | None = None) -> list[tuple[int, np.ndarray]]:
+        """SD anchors of `world` around pose (x, y, yaw): [(cls, (n_points, 2) ego metres)] (sd_anchors;
+        cfg None: AnchorConfig())."""
+        cfg = AnchorConfig() if cfg is None else cfg
+        if world not in self.roads:
+            raise ValueError(f"SD layer: no SD map for world {world!r} (have {', '.join(sorted(self.roads))})")
+        key = (world, cfg)
+        if key not in self._anchor_index:
+            els = sd_anchor_elements(self.roads[world], cfg)
+            self._anchor_index[key] = WindowIndex(els, self.grid.x_max, self.grid.y_max) if els else None
+        return window_vectors(self._anchor_index[key], pose, n_points, cfg.min_anchor_m)
 
-def simulated_memory(truth: Sequence[tuple[int, np.ndarray]], rng: np.random.Generator, cfg: PGInputConfig,
-                     grid: BEVGrid = DEFAULT_GRID) -> np.ndarray:
-    """True ego vectors [(cls, (P, 2) m)] -> (3, H, W) float32 memory raster, degraded (module doc)."""
-    out_shape = (3,) + grid.shape
+
+def simulated_memory_vectors(truth: Sequence[tuple[int, np.ndarray]], rng: np.random.Generator,
+                             cfg: PGInputConfig) -> list[tuple[int, np.ndarray]]:
+    """True ego vectors [(cls, (P, 2) m)] -> the memory's vectors [(cls, (P, 2) m)], degraded (module doc);
+    [] for a sample without memory."""
     if rng.uniform() < cfg.mem_p_empty:
-        return np.zeros(out_shape, np.float32)
+        return []
     ang = math.radians(rng.uniform(-cfg.mem_rot_deg, cfg.mem_rot_deg))
     r, a = cfg.mem_shift_m * math.sqrt(rng.uniform()), rng.uniform(0.0, 2.0 * math.pi)
     rot = np.array([[math.cos(ang), -math.sin(ang)], [math.sin(ang), math.cos(ang)]])
@@ -127,12 +158,37 @@ def simulated_memory(truth: Sequence[tuple[int, np.ndarray]], rng: np.random.Gen
         if rng.uniform() < cfg.mem_p_drop:
             continue
         kept.append((int(c), np.asarray(p, np.float64) @ rot.T + shift + noise))
-    return rasterize(kept, grid).astype(np.float32)
+    return kept
+
+
+def simulated_memory(truth: Sequence[tuple[int, np.ndarray]], rng: np.random.Generator, cfg: PGInputConfig,
+                     grid: BEVGrid = DEFAULT_GRID) -> np.ndarray:
+    """True ego vectors [(cls, (P, 2) m)] -> (3, H, W) float32 memory raster, degraded (module doc)."""
+    return rasterize(simulated_memory_vectors(truth, rng, cfg), grid).astype(np.float32)
+
+
+def sd_shift_px(seed: int, max_shift_px: int) -> tuple[int, int]:
+    """The (rows, cols) shift `jitter_sd_raster` draws for one sample from a generator seeded with `seed`
+    (the same draw), so the SD anchors move with the raster (tests check that the two agree)."""
+    g = torch.Generator().manual_seed(seed)
+    dr, dc = torch.randint(-max_shift_px, max_shift_px + 1, (1, 2), generator=g)[0].tolist()
+    return int(dr), int(dc)
+
+
+def collate_pg(samples: list[dict]) -> dict:
+    """PGMapNet samples -> the batch dict: `collate` plus the anchor keys (B, A, P, 2), (B, A), (B, A)
+    where every sample has them (each sample has the same number of slots)."""
+    batch = collate(samples)
+    for k in ANCHOR_KEYS:
+        if k not in batch and all(k in s for s in samples):
+            batch[k] = torch.from_numpy(np.stack([s[k] for s in samples]))
+    return batch
 
 
 @dataclass
 class PGFrameSet(FrameSet):
-    """A FrameSet whose samples also carry sd_raster (1, H, W) and memory_raster (3, H, W)."""
+    """A FrameSet whose samples also carry sd_raster (1, H, W), memory_raster (3, H, W) and the anchors
+    anchor_pts (A, P, 2), anchor_cls (A,), anchor_valid (A,) (A = pg.anchors.slots)."""
 
     sd: SDLayer | None = None
     pg: PGInputConfig = field(default_factory=PGInputConfig)
@@ -144,18 +200,45 @@ class PGFrameSet(FrameSet):
         s = super().sample(i, epoch)
         f = self.frames
         sd = self.sd.raster(str(f.world[i]), f.poses[i], self.pg.sd_line_px)  # (1, H, W)
+        shift = (0, 0)
         if self.training and self.pg.sd_jitter_m > 0:
             seed = int(np.random.default_rng([self.seed, epoch, i, _SD_STREAM]).integers(2**62))
             g = torch.Generator().manual_seed(seed)
             px = int(round(self.pg.sd_jitter_m / self.grid.res))
             sd = jitter_sd_raster(torch.from_numpy(sd)[None], px, g)[0].numpy()
+            shift = sd_shift_px(seed, px) if px > 0 else (0, 0)
         s["sd_raster"] = sd
+        memory: list[tuple[int, np.ndarray]] = []
         if self.training or self.pg.eval_memory == "simulated":
             rng = np.random.default_rng([self.seed, epoch, i, _MEM_STREAM])
-            s["memory_raster"] = simulated_memory(f.true_vectors(i), rng, self.pg, self.grid)
-        else:
-            s["memory_raster"] = np.zeros((3,) + self.grid.shape, np.float32)
+            memory = simulated_memory_vectors(f.true_vectors(i), rng, self.pg)
+        s["memory_raster"] = rasterize(memory, self.grid).astype(np.float32)  # (3, H, W), zeros: none
+        n_points = self.cfg.num_points
+        sd_vecs = self.sd.anchors(str(f.world[i]), f.poses[i], n_points, self.pg.anchors)
+        if shift != (0, 0):  # the raster moved by (rows, cols): row 0 is the front, column 0 the left
+            move = np.array([-shift[0] * self.grid.res, -shift[1] * self.grid.res])
+            sd_vecs = [(c, p + move) for c, p in sd_vecs]
+        s.update(anchor_arrays(memory, sd_vecs, self.pg.anchors.slots, self.grid, n_points))
         return s
+
+    def batches(self, batch_size: int, shuffle: bool, epoch: int = 0) -> Iterator[dict]:
+        """FrameSet.batches, stacked by `collate_pg` (the anchor keys included)."""
+        order = np.random.default_rng([self.seed, epoch]).permutation(len(self)) if shuffle else np.arange(len(self))
+        for a in range(0, len(order), batch_size):
+            yield collate_pg([self.sample(int(i), epoch) for i in order[a : a + batch_size]])
+
+    def forever(self, batch_size: int, start_batch: int = 0) -> Iterator[dict]:
+        """FrameSet.forever (the same batch b for the same arguments), stacked by `collate_pg`."""
+        per_epoch = len(self) // batch_size
+        if per_epoch == 0:
+            raise ValueError(f"{len(self)} frames cannot fill one batch of {batch_size}")
+        b = start_batch
+        while True:
+            epoch, slot = divmod(b, per_epoch)
+            order = np.random.default_rng([self.seed, epoch]).permutation(len(self))
+            idx = order[slot * batch_size : (slot + 1) * batch_size]
+            yield collate_pg([self.sample(int(i), epoch) for i in idx])
+            b += 1
 
 
 def with_pg_inputs(fs: FrameSet, worlds: Sequence[World], training: bool, pg: PGInputConfig = PGInputConfig(),
@@ -189,5 +272,6 @@ def build_pg_split(split: str, n_frames: int, seed: int, bias: str, training: bo
     return with_pg_inputs(fs, split_worlds(split), training, pg)
 
 
-__all__ = ["MEMORY_MODES", "PGFrameSet", "PGInputConfig", "SDLayer", "build_pg_split", "simulated_memory",
-           "split_worlds", "with_pg_inputs"]
+__all__ = ["ANCHOR_KEYS", "MEMORY_MODES", "AnchorConfig", "PGFrameSet", "PGInputConfig", "SDLayer", "anchor_arrays",
+           "build_pg_split", "collate_pg", "sd_anchor_elements", "sd_shift_px", "simulated_memory",
+           "simulated_memory_vectors", "split_worlds", "window_vectors", "with_pg_inputs"]
