@@ -9,10 +9,13 @@ inference frames/s in the same run. Prints markdown tables; --json-out writes ev
 Model names are those of changedet.frames.model_zoo, so the ablations are scored too: the PriorMaskMap
 ones (paper Table 4, on the rotation set) and the PGMapNet ones (its paper's Table 2; PGMapNet
 reads the SD map and the memory, not the biased HD prior, so its rows do not depend on the bias).
-A model's checkpoint is ``<checkpoint-dir>/<name>_tiny.pt`` and must hold that model.
+A model's checkpoint is ``<checkpoint-dir>/<name>_tiny.pt`` and must hold that model; ``--checkpoint
+LABEL=MODEL:PATH`` adds a row LABEL for another checkpoint of MODEL (e.g. the paper-recipe PriorMaskMap
+beside the shipped nightly one).
 
     .venv/bin/python -m bench.bench_train_eval [--frames 160] [--biases mixed,addition,...]
         [--models copy-prior,noprior,hrmapnet,priormaskmap] [--checkpoint-dir models/weights] [--json-out F]
+        [--checkpoint priormaskmap-paper=priormaskmap:models/weights/priormaskmap_paper_tiny.pt]
     # paper Table 4 (ablations on rotation bias):
     .venv/bin/python -m bench.bench_train_eval --biases rotation \
         --models priormaskmap,priormaskmap-novec,priormaskmap-noscp,priormaskmap-nocrm
@@ -63,6 +66,8 @@ def main() -> None:
     ap.add_argument("--biases", default=",".join(EVAL_BIASES))
     ap.add_argument("--models", default="copy-prior,noprior,hrmapnet,priormaskmap")
     ap.add_argument("--checkpoint-dir", type=Path, default=WEIGHTS_DIR)
+    ap.add_argument("--checkpoint", action="append", default=[], metavar="LABEL=MODEL:PATH",
+                    help="one more row: LABEL scored with the MODEL checkpoint at PATH (repeatable)")
     ap.add_argument("--json-out", type=Path, default=None)
     args = ap.parse_args()
     torch.set_num_threads(1)
@@ -79,6 +84,14 @@ def main() -> None:
             models[name] = load_network(ckpt, expect=name)[0]
         else:
             print(f"(skipping {name}: no checkpoint {ckpt})")
+    labels = set()  # rows added by --checkpoint (PACE IoU is reported for them too)
+    for spec in args.checkpoint:
+        label, sep, rest = spec.partition("=")
+        model_name, sep2, path = rest.partition(":")
+        if not (sep and sep2 and label and path):
+            ap.error(f"--checkpoint {spec!r}: expected LABEL=MODEL:PATH")
+        models[label] = load_network(Path(path), expect=canonical_name(model_name))[0]
+        labels.add(label)
     results: dict = {"frames": args.frames, "seed": args.seed, "sets": {}, "pace_iou": {}, "frames_per_s": {}}
     val_worlds = split_worlds("val") if any(m is not None and is_pgmapnet(m) for m in models.values()) else []
     for bias in biases:
@@ -97,8 +110,8 @@ def main() -> None:
             results["sets"][bias][name] = {"row": summary_row(res), "full": res}
             if model is not None:
                 results["frames_per_s"].setdefault(name, []).append(res["frames_per_s"])
-            if name == "priormaskmap" and bias in ("mixed", "rotation", "clean"):
-                results["pace_iou"][bias] = pace_iou(model, fs)
+            if (name == "priormaskmap" or name in labels) and bias in ("mixed", "rotation", "clean"):
+                results["pace_iou"].setdefault(name, {})[bias] = pace_iou(model, fs)
             print(f"[{bias}] {name}: {results['sets'][bias][name]['row']}", flush=True)
 
     print("\n### AP per class and mAP (x100), real-map validation split\n")
@@ -126,9 +139,11 @@ def main() -> None:
             print(f"| {n} | " + " | ".join(flags) + f" | {row['divider']} | {row['ped_crossing']} | "
                   f"{row['boundary']} | {row['mAP']} |")
     if results["pace_iou"]:
-        print("\n### PACE IoU against Eq. 2 labels\n\n| bias | reliable | erroneous | empty |\n| --- | --- | --- | --- |")
-        for bias, iou in results["pace_iou"].items():
-            print(f"| {bias} | {iou['reliable']} | {iou['erroneous']} | {iou['empty']} |")
+        print("\n### PACE IoU against Eq. 2 labels\n\n| model | bias | reliable | erroneous | empty |\n"
+              "| --- | --- | --- | --- | --- |")
+        for name, per_bias in results["pace_iou"].items():
+            for bias, iou in per_bias.items():
+                print(f"| {name} | {bias} | {iou['reliable']} | {iou['erroneous']} | {iou['empty']} |")
     if results["frames_per_s"]:
         print("\n### Inference speed (frames/s, batch 8, 1 thread, this run)\n\n| model | frames/s |\n| --- | --- |")
         for name, v in results["frames_per_s"].items():

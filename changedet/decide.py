@@ -114,33 +114,29 @@ class DecisionConfig:
 NETWORK_SOURCES = ("model", "pgmapnet")  # frame sources whose PACE comes from the network (changedet.frames.network, pg_source)
 
 # Decisions for network frames (PriorMaskMap PACE), calibrated on the TRAINING geography only (the validation
-# maps in shared/data are the test set and were not used), for the shipped checkpoint (4,885 steps):
-#   .venv/bin/python -m bench.bench_decision_calibration --json-out data/calibration.json
-# (osm:helsinki and osm:kotka; per world a no-change run with 3 nights x 8 random drives and an 8-change run,
-# seed 0, auto-apply off so no patch resets evidence; the kept stores re-decided over a grid of floors).
-# The network's erroneous signal on UNCHANGED tiles is far above the oracle's (~0): with the oracle floors
-# (0.04 / 4) 15.7 % of the unchanged tiles' (tile, traversal) rows vote "changed" (the vote model assumes 5 %)
-# and 5 unchanged tiles became `changed`; the 25 truly changed tiles of the change runs mostly stay inside that
-# noise. The erroneous MASS separates better than the share: every pair with min_err_mass 20 leaves no
-# unchanged training tile `changed` and finds 1 of the 25; at 15, 1 false `changed` tile remains (the previous
-# checkpoint's preset, 0.12 / 15). Among the pairs without a false tile and with the most true ones, this one
-# has the fewest noise votes (0.7 % of unchanged rows), then the lowest floors (docs/results.md
-# "Decision calibration for network frames").
-# Vector votes (`vec_min_m`) were swept too (stage 2 of the same command, beside these floors and alone): alone they
-# find 0 of the 25 changed training tiles at every floor (5-45 m, share 0-0.5), because this checkpoint's vectors
-# follow the prior where the world changed (bench/bench_vector_tolerance.py); they stay off here.
+# maps in shared/data are the test set and were not used), for the shipped checkpoint (the nightly recipe,
+# models/weights/priormaskmap_tiny.json):
+#   .venv/bin/python -m bench.bench_decision_calibration --worlds osm:kotka,osm:<shared data>/osm/krems.osm.gz
+# (two training towns; per world a no-change run with 3 nights x 8 random drives and an 8-change run, seed 0,
+# auto-apply off so no patch resets evidence; the kept stores re-decided over a grid of floors). This checkpoint
+# is quiet on unchanged tiles: 0.1 % of their (tile, traversal) rows vote at the lowest floors, none turn
+# `changed`, and 16 of the 26 changed tiles are found (0.04 - 0.08 with mass 4; 0.10 finds 15). The rule
+# (no false tile, then the most true tiles, then the fewest noise votes, then the lowest floors) gives the
+# oracle's own floors. The paper-recipe checkpoint needed 0.10 / 20 and found 1 of 25 (docs/results.md
+# "Nightly recipe (issue 15)").
+# Vector votes (`vec_min_m`) were swept too (stage 2 of the same command): they add no true tile at any floor
+# and add noise votes (0.2 - 4.4 % of unchanged rows); they stay off.
 MODEL_DECISION = DecisionConfig(
-    vote_share=0.10,  # erroneous share; 0.10-0.15 give the same decisions at this mass floor (0.04: 1.1 % noise votes)
-    min_err_mass=20.0,  # erroneous mass (cell-equivalents, 5 m^2): below it 1-5 unchanged training tiles turn `changed`
+    vote_share=0.04,  # erroneous share; 0.04-0.08 give the same decisions at this mass floor
+    min_err_mass=4.0,  # erroneous mass (cell-equivalents, 1 m^2); 8-15 lose 1-2 changed tiles
     err_cell_level=0.5,  # the cell level of the no-vote cap: unchanged from the oracle's
     # hit / false-alarm rates stay the oracle's: with these floors the measured false-alarm rate per vote is
-    # ~0.007 (< the 0.05 assumed), so each vote is weighed conservatively
+    # ~0.001 (< the 0.05 assumed), so each vote is weighed conservatively
 )
 # Whether runs on network frames decide with MODEL_DECISION by default (`default_decision`). On, as a product
-# rule: a missed change leaves the prior as it was (later nights add evidence), a false update corrupts it. On the
-# real maps (the test set, docs/results.md "Third session") with the shipped checkpoint, tile F1 is 0.67 / 0.25 /
-# 0.50 / 0.57 (AV2 adcf / 7fab / 3bff, Lanelet2) and false updates 0 / 5.1 / 5.6 / 0 %; the no-change control
-# still gets 2 patches applied (5.1 %). The thresholds were chosen on the training worlds only; this switch is policy.
+# rule: a missed change leaves the prior as it was (later nights add evidence), a false update corrupts it. The
+# real maps' figures with this preset are in docs/results.md "Nightly recipe (issue 15)". The thresholds were
+# chosen on the training worlds only; this switch is policy.
 NETWORK_PRESET_BY_DEFAULT = True
 
 

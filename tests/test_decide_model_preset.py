@@ -14,9 +14,13 @@ from changedet.frames.network import ModelFrameSource
 from changedet.frames.sources import make_source
 from changedet.night import NightConfig
 
-# one unchanged tile seen whole by three traversals, at the network's noise on the training worlds: erroneous
-# share 0.10 and mass 8 cell-equivalents (about the 95th percentile of unchanged rows, see MODEL_DECISION)
-NOISE_ERR, NOISE_REL = 8.0, 72.0  # share 8 / 80 = 0.10
+# one unchanged tile seen whole by three traversals, at the shipped network's noise on the training worlds:
+# erroneous mass <= 0.2 cell-equivalents and share <= 0.004 on every unchanged row (see MODEL_DECISION); the
+# paper-recipe checkpoint's was share 0.10 and mass 8 (its 95th percentile)
+NOISE_ERR, NOISE_REL = 0.5, 120.0
+OLD_NOISE_ERR, OLD_NOISE_REL = 8.0, 72.0  # share 8 / 80 = 0.10
+# a re-striped divider in a tile, as the shipped network sees it in a scenario (share ~0.1, mass ~20)
+RESTRIPE_ERR, RESTRIPE_REL = 20.0, 180.0
 CELLS = 8000  # cells of the tile each traversal observed (of 10,000)
 
 
@@ -30,7 +34,8 @@ def test_preset_chosen_by_frame_source_name():
     assert DecisionConfig.for_source("oracle") == DecisionConfig()
     assert DecisionConfig.for_source("model") is MODEL_DECISION
     assert DecisionConfig.for_source("pgmapnet") is MODEL_DECISION  # PACE still from PriorMaskMap
-    assert MODEL_DECISION != DecisionConfig()
+    assert MODEL_DECISION.min_err_mass >= DecisionConfig().min_err_mass  # never below the oracle's floors
+    assert MODEL_DECISION.vote_share >= DecisionConfig().vote_share
     with pytest.raises(ValueError, match="camera"):
         DecisionConfig.for_source("camera")
 
@@ -49,11 +54,17 @@ def test_night_config_takes_the_source_default(monkeypatch, by_default):
         NightConfig.for_source("camera")
 
 
-def test_model_preset_rejects_network_noise_the_oracle_preset_accepts():
-    votes, state = _tile_state(DecisionConfig(), NOISE_ERR, NOISE_REL)
-    assert votes.all() and state == "changed"  # three noisy traversals change the tile under the oracle preset
+def test_model_preset_rejects_the_networks_noise_and_finds_a_restriped_divider():
     votes, state = _tile_state(MODEL_DECISION, NOISE_ERR, NOISE_REL)
     assert not votes.any() and state == "unchanged"
+    votes, state = _tile_state(MODEL_DECISION, RESTRIPE_ERR, RESTRIPE_REL)
+    assert votes.all() and state == "changed"
+
+
+def test_the_paper_recipes_noise_would_change_tiles_at_these_floors():
+    """Why the floors belong to a checkpoint: the old network's noise passes them (it needed 0.10 / 20)."""
+    votes, state = _tile_state(MODEL_DECISION, OLD_NOISE_ERR, OLD_NOISE_REL)
+    assert votes.all() and state == "changed"
 
 
 def test_model_preset_still_votes_on_a_deleted_divider():

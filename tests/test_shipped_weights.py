@@ -1,4 +1,5 @@
-"""The shipped checkpoints: PriorMaskMap, its two baselines and PGMapNet load as the models they name, the
+"""The shipped checkpoints: PriorMaskMap (the nightly recipe's, what the flow runs), the paper-recipe
+PriorMaskMap and its two baselines of the paper's comparison, and PGMapNet load as the models they name, the
 paper's comparison runs out of the box (`changedet bench model --model hrmapnet | noprior`), and the
 weights folder stays within its 20 MB."""
 
@@ -27,10 +28,24 @@ def test_each_shipped_checkpoint_holds_its_model_and_its_record(name):
     assert ckpt.with_suffix(".loss.csv").is_file() and ckpt.with_suffix(".loss.png").is_file()
 
 
-def test_the_baselines_have_the_shipped_priormaskmaps_budget():
-    steps = {n: json.loads((WEIGHTS_DIR / f"{n}_tiny.json").read_text()) for n in ("priormaskmap", "hrmapnet",
-                                                                                  "noprior")}
-    assert steps["hrmapnet"]["total_steps"] == steps["noprior"]["total_steps"] == steps["priormaskmap"]["total_steps"]
+def test_the_paper_recipe_priormaskmap_is_shipped_for_the_comparison():
+    ckpt = WEIGHTS_DIR / "priormaskmap_paper_tiny.pt"
+    _, spec, _ = load_network(ckpt, expect="priormaskmap")
+    record = json.loads(ckpt.with_suffix(".json").read_text())
+    assert spec.name == "priormaskmap" and record["validation"]["frames"] > 0
+
+
+def test_the_baselines_have_the_paper_priormaskmaps_budget():
+    """The paper's comparison (Tables 1-2) is at one budget: the baselines against the paper-recipe PriorMaskMap."""
+    steps = {n: json.loads((WEIGHTS_DIR / f"{n}_tiny.json").read_text())["total_steps"]
+             for n in ("priormaskmap_paper", "hrmapnet", "noprior")}
+    assert steps["hrmapnet"] == steps["noprior"] == steps["priormaskmap_paper"]
+
+
+def test_the_shipped_priormaskmap_is_the_nightly_recipes():
+    record = json.loads((WEIGHTS_DIR / "priormaskmap_tiny.json").read_text())
+    assert record["data"]["prior_mix"] == "nightly" and record["data"]["dataset_config"]["nightly"]["world_side"] == 1.0
+    assert "osm:helsinki" not in record["data"]["train_worlds"]  # the demo's world is held out
 
 
 def test_the_weights_folder_is_within_budget():
