@@ -143,3 +143,16 @@ def test_missing_and_corrupt_sources(tmp_path: Path):
     bad.write_bytes(b"\x00\x00\x00\x10not a pbf at all" * 8)
     with pytest.raises(ImportFormatError, match="bad.osm.pbf"):
         build_osm_world(bad)
+
+
+def test_osm_worlds_are_named_alike_for_training_and_benchmarks(data_dir):
+    """`osm:osm/krems.osm.gz` (relative to the shared data) names the same extract for `train` and `bench changes`."""
+    from changedet.synth.osm_world import osm_source
+
+    if not (data_dir / "osm" / "krems.osm.gz").is_file():
+        pytest.skip("the shared data has no osm/krems.osm.gz")
+    src = osm_source("osm:osm/krems.osm.gz")
+    assert src.is_file() and src.name == "krems.osm.gz"
+    assert osm_source("osm:helsinki") == "osm:helsinki"
+    with pytest.raises(ValueError, match="no such OSM extract"):
+        osm_source("osm:osm/atlantis.osm.gz")

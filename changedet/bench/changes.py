@@ -39,12 +39,12 @@ import shapely
 from changedet.bench import metrics as M
 from changedet.decide import MODEL_DECISION, DecisionConfig, default_decision
 from changedet.frames.network import ModelFrameSource
+from changedet.frames.pg_source import PG_SPEC, PGFrameSource, parse_pg_spec
 from changedet.frames.snapshot import PriorSnapshot
 from changedet.frames.sources import make_source
 from changedet.night import NightConfig, discover_logs, merge_results, run_log, tile_states, update_region
-from changedet.patches.lifecycle import list_patches
 from changedet.patches.build import patch_config_for_source
-from changedet.frames.pg_source import PG_SPEC, PGFrameSource, parse_pg_spec
+from changedet.patches.lifecycle import list_patches
 from changedet.synth.drives import DriveConfig
 from changedet.synth.mix import ChangeMix
 from changedet.synth.simulate import SimulateConfig, make_scenario, write_night, write_truth
@@ -104,9 +104,9 @@ def read_map_source(source: str, region: str = REGION) -> ImportResult:
             w = procedural_world()
         return ImportResult(tmerc_region(region, 24.94, 60.17), w.elements, w.lanes, source=text)
     if text.startswith("osm:"):
-        from changedet.synth.osm_world import build_osm_world
+        from changedet.synth.osm_world import build_osm_world, osm_source
 
-        reg, w = build_osm_world(text, region)
+        reg, w = build_osm_world(osm_source(text), region)
         return ImportResult(reg, w.elements, w.lanes, w.sd_roads, source=text)
     path = Path(text)
     if not path.exists():

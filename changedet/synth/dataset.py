@@ -33,8 +33,8 @@ from changedet.paths import project_data_dir, shared_data_dir
 from changedet.synth.bias import TOPOLOGY_BIASES, LocalChangeConfig, biased_prior, local_prior, local_world
 from changedet.synth.drives import DriveConfig, plan_traversals
 from changedet.synth.procedural import ProceduralConfig, procedural_world
-from changedet.synth.sensor import SensorConfig, dashed_flags, render_frame
 from changedet.synth.segments import SegmentConfig, segment_world
+from changedet.synth.sensor import SensorConfig, dashed_flags, render_frame
 from changedet.synth.world import World
 from mapstore.window import WindowIndex
 from models.bev import DEFAULT_GRID, BEVGrid, nearest_first, rasterize
@@ -220,18 +220,9 @@ def load_world(source: str | Path) -> World:
             raise ValueError(f"{text}: procedural world index must be in 0..{len(worlds) - 1}")
         return worlds[k]
     if text.startswith("osm:"):
-        from changedet.synth.osm_world import build_osm_world
-        from mapstore.importers.osm import SHIPPED_EXTRACTS
+        from changedet.synth.osm_world import build_osm_world, osm_source
 
-        name = text[4:]
-        if name.strip().lower() in SHIPPED_EXTRACTS:
-            src: str | Path = text
-        else:  # osm:PATH, an OSM extract (.osm, .osm.gz, .pbf); a relative path may be under the shared data
-            src = Path(name)
-            if not src.is_absolute() and not src.exists():
-                src = shared_data_dir() / name
-            if not src.is_file():
-                raise ValueError(f"{text}: no such OSM extract (nor under {shared_data_dir()})")
+        src = osm_source(text)  # a shipped extract, or an extract file (relative: under the shared data too)
         _, w = build_osm_world(src)
         w.name = text
         return w

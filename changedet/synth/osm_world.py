@@ -296,6 +296,23 @@ def _drop_small_holes(geom: Polygon | MultiPolygon, min_area: float) -> Polygon 
     return polys[0] if len(polys) == 1 else MultiPolygon(polys)
 
 
+def osm_source(spec: str) -> str | Path:
+    """``osm:NAME`` of a shipped extract -> itself; ``osm:PATH`` -> the extract file, a relative PATH also looked
+    up under the shared data (``osm:osm/krems.osm.gz``). ValueError naming the spec when there is no such file."""
+    from changedet.paths import shared_data_dir
+    from mapstore.importers.osm import SHIPPED_EXTRACTS
+
+    name = spec.removeprefix("osm:")
+    if name.strip().lower() in SHIPPED_EXTRACTS:
+        return spec
+    src = Path(name)
+    if not src.is_absolute() and not src.exists():
+        src = shared_data_dir() / name
+    if not src.is_file():
+        raise ValueError(f"{spec}: no such OSM extract (nor under {shared_data_dir()})")
+    return src
+
+
 def build_osm_world(source: str | Path, region_name: str = "osm",
                     cfg: OSMWorldConfig | None = None) -> tuple[Region, OSMWorld]:
     """Generate the HD world of an OSM source (``osm:helsinki``, a .pbf / .osm path); see module docstring.
