@@ -39,12 +39,12 @@ import numpy as np
 import torch
 from shapely.geometry import LineString, Polygon
 
-from changedet.decide import DecisionConfig, decide_tiles
-from changedet.evidence.traversal import EvidenceConfig, cell_evidence, local_map
-from changedet.evidence.process import prior_near
-from changedet.evidence.ingest import IngestMeta, ingest_traversals
-from changedet.evidence.vectors import vector_disagreement
 from changedet.bench.metrics import tile_scores, truth_tiles
+from changedet.decide import DecisionConfig, decide_tiles
+from changedet.evidence.ingest import IngestMeta, ingest_traversals
+from changedet.evidence.process import prior_near
+from changedet.evidence.traversal import EvidenceConfig, cell_evidence, local_map
+from changedet.evidence.vectors import vector_disagreement
 from changedet.frames.oracle import OracleConfig, OracleFrameSource
 from mapstore.crs import tmerc_region
 from mapstore.elements import MapElement

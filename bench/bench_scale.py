@@ -54,8 +54,8 @@ from pathlib import Path
 import numpy as np
 
 from changedet.decide import decide_tiles, sync_changed_tiles
-from changedet.evidence.traversal import TraversalEvidence
 from changedet.evidence.ingest import IngestMeta, ingest_traversal
+from changedet.evidence.traversal import TraversalEvidence
 from mapstore import tiles
 from mapstore.crs import tmerc_region
 from mapstore.store import MapStore

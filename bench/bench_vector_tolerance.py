@@ -21,12 +21,12 @@ from pathlib import Path
 import numpy as np
 from shapely import wkt
 
+from changedet.evidence.process import prior_near
 from changedet.evidence.traversal import EvidenceConfig, traversal_evidence
+from changedet.evidence.vectors import vector_disagreement
+from changedet.frames.logs import read_log
 from changedet.frames.network import ModelFrameSource
 from changedet.frames.snapshot import PriorSnapshot
-from changedet.evidence.process import prior_near
-from changedet.frames.logs import read_log
-from changedet.evidence.vectors import vector_disagreement
 from mapstore import tiles
 from mapstore.store import MapStore
 

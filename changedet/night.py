@@ -35,14 +35,14 @@ from typing import Any
 
 import sql as sql_files
 from changedet.decide import DecisionConfig, decide_tiles, default_decision
+from changedet.evidence.ingest import IngestMeta, ingest_traversal
+from changedet.evidence.process import process_log
 from changedet.evidence.traversal import EvidenceConfig, TraversalEvidence
+from changedet.frames.logs import META_FILE, REAL_SENSOR_KINDS, LogError, read_log
 from changedet.frames.network import InferConfig
 from changedet.frames.snapshot import PriorSnapshot
-from changedet.evidence.process import process_log
-from changedet.evidence.ingest import IngestMeta, ingest_traversal
-from changedet.frames.logs import META_FILE, REAL_SENSOR_KINDS, LogError, read_log
-from changedet.patches.lifecycle import apply_patch, list_patches, patch_summary
 from changedet.patches.build import PatchConfig, build_patches, patch_config_for_source
+from changedet.patches.lifecycle import apply_patch, list_patches, patch_summary
 from changedet.patches.vet import VetConfig, vet_candidates
 from mapstore.geojson_io import export_geojson
 from mapstore.versioning import PatchConflict

@@ -28,11 +28,11 @@ from cli_run import run
 from shapely.geometry import Polygon
 
 from changedet import night
+from changedet.evidence.ingest import IngestMeta, ingest_traversal
 from changedet.evidence.traversal import TraversalEvidence
+from changedet.frames.logs import LogError, LogMeta, Poses, write_log
 from changedet.frames.network import OracleFrameSource
 from changedet.frames.snapshot import PriorSnapshot
-from changedet.evidence.ingest import IngestMeta, ingest_traversal
-from changedet.frames.logs import LogError, LogMeta, Poses, write_log
 from changedet.synth.procedural import procedural_world
 from mapstore.checksum import store_checksum
 from mapstore.crs import tmerc_region

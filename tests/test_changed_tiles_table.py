@@ -18,13 +18,13 @@ import pytest
 
 import sql as sql_files
 from changedet import decide
-from changedet.patches.lifecycle import apply_patch, rollback_patch
 from changedet.patches.build import build_patches
-from mapstore.tiles import wgs84_bounds
+from changedet.patches.lifecycle import apply_patch, rollback_patch
 from changedet.patches.vet import vet_candidates
 from mapstore import tiles
 from mapstore.crs import av2_city_region
 from mapstore.store import MapStore
+from mapstore.tiles import wgs84_bounds
 
 # What tile_overview computed before migration 003 (tile_state LEFT JOIN tile_wgs84): the reference.
 REFERENCE = """

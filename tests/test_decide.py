@@ -9,6 +9,14 @@ import pytest
 from evidence_world import CROSSWALK, oracle_traversal, poses_along, road_elements
 from shapely.geometry import LineString, box
 
+from changedet.bench.metrics import (
+    MetricsConfig,
+    event_detection,
+    event_tiles,
+    false_update_share,
+    tile_scores,
+    truth_tiles,
+)
 from changedet.decide import (
     DecisionConfig,
     decide_tiles,
@@ -18,16 +26,8 @@ from changedet.decide import (
     tiles_in_state,
     traversal_votes,
 )
-from changedet.evidence.traversal import traversal_evidence
 from changedet.evidence.ingest import IngestMeta, ingest_traversal
-from changedet.bench.metrics import (
-    MetricsConfig,
-    event_detection,
-    event_tiles,
-    false_update_share,
-    tile_scores,
-    truth_tiles,
-)
+from changedet.evidence.traversal import traversal_evidence
 from changedet.frames.oracle import OracleConfig
 from mapstore import tiles
 from mapstore.crs import tmerc_region

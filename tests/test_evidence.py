@@ -8,8 +8,8 @@ from evidence_world import CROSSWALK, oracle_traversal, poses_along, road_elemen
 
 from changedet.decide import DecisionConfig
 from changedet.evidence.traversal import EvidenceConfig, cell_evidence, local_map, traversal_evidence
-from changedet.frames.outputs import FrameOutputs
 from changedet.frames.oracle import OracleConfig, pace_labels
+from changedet.frames.outputs import FrameOutputs
 from mapstore import tiles
 from mapstore.window import ego_to_region
 from models.bev import DEFAULT_GRID

@@ -16,9 +16,9 @@ import pytest
 import torch
 
 from changedet.evidence import ingest
+from changedet.evidence.ingest import IngestMeta
 from changedet.evidence.traversal import EvidenceConfig, TraversalEvidence, cell_evidence
 from changedet.frames.outputs import FrameOutputs, FrameVector
-from changedet.evidence.ingest import IngestMeta
 from mapstore import tiles
 from mapstore.window import ego_to_region
 from models.bev import DEFAULT_GRID

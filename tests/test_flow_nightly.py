@@ -15,12 +15,11 @@ import pytest
 from flow_world import REGION, snapshot
 
 from changedet import cli, night
-
 from changedet.bench import metrics
-from changedet.frames.network import FrameSourceError, ModelFrameSource, OracleFrameSource
-from changedet.frames.snapshot import PriorSnapshot
 from changedet.evidence.process import process_log
 from changedet.frames.logs import LogError
+from changedet.frames.network import FrameSourceError, ModelFrameSource, OracleFrameSource
+from changedet.frames.snapshot import PriorSnapshot
 from changedet.synth.simulate import read_truth
 from mapstore.store import MapStore
 

@@ -26,7 +26,6 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from shapely.geometry import LineString, Polygon
 
-from changedet.patches.fuse import ObservedVector, fuse
 from changedet.frames.logs import (
     FRAMES_FILE,
     META_FILE,
@@ -38,6 +37,7 @@ from changedet.frames.logs import (
     read_log,
     write_log,
 )
+from changedet.patches.fuse import ObservedVector, fuse
 from changedet.synth.changes import ChangeNotApplicable, apply_world_changes
 from changedet.synth.procedural import procedural_world
 from mapstore.checksum import store_checksum

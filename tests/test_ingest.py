@@ -11,8 +11,8 @@ import shapely
 from evidence_world import oracle_traversal, poses_along, road_elements
 
 from changedet.evidence import ingest
-from changedet.evidence.traversal import traversal_evidence
 from changedet.evidence.ingest import IngestMeta, ingest_traversal, ingest_traversals
+from changedet.evidence.traversal import traversal_evidence
 from mapstore.crs import tmerc_region
 from mapstore.store import MapStore
 

@@ -19,8 +19,8 @@ import numpy as np
 import pytest
 
 from changedet import night
-from changedet.evidence.traversal import TraversalEvidence
 from changedet.evidence.ingest import IngestMeta, ingest_traversal
+from changedet.evidence.traversal import TraversalEvidence
 from mapstore import tiles
 from mapstore.checksum import store_checksum
 from mapstore.crs import tmerc_region

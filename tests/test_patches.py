@@ -10,8 +10,8 @@ import pytest
 import shapely
 from shapely.geometry import LineString
 
-from changedet.patches.fuse import FuseConfig, ObservedVector, fuse
 from changedet.patches.build import PatchConfig, build_patches, diff_group, tile_groups
+from changedet.patches.fuse import FuseConfig, ObservedVector, fuse
 from mapstore import tiles
 
 

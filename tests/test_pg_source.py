@@ -25,12 +25,10 @@ import pytest
 import torch
 from cli_run import run_cli
 
-from changedet.frames.outputs import FrameOutputs
-from changedet.frames.network import FrameSourceError, InferConfig, ModelFrameSource, OracleFrameSource
-from changedet.frames.snapshot import PriorSnapshot
-from changedet.frames.sources import make_source
 from changedet.evidence.ingest import IngestMeta, ingest_traversal
 from changedet.frames.logs import list_logs, read_log
+from changedet.frames.network import FrameSourceError, InferConfig, ModelFrameSource, OracleFrameSource
+from changedet.frames.outputs import FrameOutputs
 from changedet.frames.pg_source import (
     DEFAULT_PG_CHECKPOINT,
     PGFrameSource,
@@ -39,6 +37,8 @@ from changedet.frames.pg_source import (
     load_pg_checkpoint,
     parse_pg_spec,
 )
+from changedet.frames.snapshot import PriorSnapshot
+from changedet.frames.sources import make_source
 from changedet.synth.drives import DriveConfig
 from changedet.synth.mix import ChangeMix
 from changedet.synth.procedural import procedural_world

@@ -9,8 +9,8 @@ from dataclasses import replace
 import pytest
 import torch
 
-from changedet.synth.dataset import FrameSet, cached_frames, load_world
 from changedet.bench.val_pictures import ValPictureConfig, _frame_indices, save_val_pictures
+from changedet.synth.dataset import FrameSet, cached_frames, load_world
 from models.config import tiny
 from models.priormaskmap import build_model
 from models.train import save_weights

@@ -9,19 +9,18 @@ from datetime import datetime, timedelta
 import numpy as np
 import pytest
 import shapely
+from evidence_world import CROSSWALK, oracle_traversal, road_elements
 from shapely.geometry import LineString, Polygon
 
-from changedet.decide import decide_tiles, tiles_in_state
-from changedet.decide import DecisionConfig, traversal_votes, vector_votes
+import sql as sql_files
+from changedet.decide import DecisionConfig, decide_tiles, tiles_in_state, traversal_votes, vector_votes
+from changedet.evidence.ingest import IngestMeta, ingest_traversal
 from changedet.evidence.traversal import EvidenceConfig, traversal_evidence
 from changedet.evidence.vectors import outlines, sample_points, vector_disagreement
-import sql as sql_files
-from changedet.evidence.ingest import IngestMeta, ingest_traversal
 from mapstore import tiles
 from mapstore.crs import tmerc_region
-from mapstore.store import MapStore
 from mapstore.elements import MapElement
-from evidence_world import CROSSWALK, oracle_traversal, road_elements
+from mapstore.store import MapStore
 
 VEC = replace(DecisionConfig(), vec_min_m=10.0, vec_share=0.1)  # vector votes on (the oracle's floors are off)
 NEW_XWALK = Polygon([(160.0, -5.0), (164.0, -5.0), (164.0, 5.0), (160.0, 5.0)])  # painted since the map was made

@@ -7,6 +7,7 @@ import pytest
 import shapely
 from shapely.geometry import LineString
 
+from changedet.patches.build import Patch, build_patches
 from changedet.patches.lifecycle import (
     PatchError,
     apply_patch,
@@ -16,7 +17,6 @@ from changedet.patches.lifecycle import (
     rollback_patch,
     save_patch,
 )
-from changedet.patches.build import Patch, build_patches
 from changedet.patches.vet import vet_candidates
 from mapstore.geojson_io import export_features
 from mapstore.store import MapStore, StoreError

@@ -6,8 +6,8 @@ import patch_scenarios as S
 import pytest
 from shapely.geometry import LineString, Polygon
 
-from changedet.patches.lifecycle import load_patch
 from changedet.patches.build import Patch, build_patches
+from changedet.patches.lifecycle import load_patch
 from changedet.patches.vet import VetConfig, op_reasons, vet, vet_candidates
 from mapstore.versioning import Op
 

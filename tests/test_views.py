@@ -11,8 +11,8 @@ import patch_scenarios as S
 import pytest
 
 import sql as sql_files
-from changedet.patches.lifecycle import apply_patch, save_patch
 from changedet.patches.build import Patch, build_patches
+from changedet.patches.lifecycle import apply_patch, save_patch
 from changedet.patches.vet import vet_candidates
 from mapstore import tiles
 from mapstore.crs import av2_city_region

@@ -9,7 +9,6 @@ import typer
 
 from changedet.cli.app import _quiet_prefect, app, echo_json, fail
 
-
 # ---- simulate, the nightly flow, its schedule, the demo (issues 3 and 7) ----
 
 

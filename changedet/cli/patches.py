@@ -9,7 +9,6 @@ import typer
 
 from changedet.cli.app import _table_text, app, echo_json, fail
 
-
 patches_app = typer.Typer(help="Candidate map patches: list, show, approve, reject, apply, roll back.",
                           no_args_is_help=True)
 app.add_typer(patches_app, name="patches")

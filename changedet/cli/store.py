@@ -9,7 +9,6 @@ import typer
 
 from changedet.cli.app import _floats4, _table_text, app, echo_json, fail
 
-
 # ---- map store: init / import / export (issue 2) ----
 
 IMPORT_FORMATS = ("av2", "lanelet2", "geojson", "osm", "opendrive")
@@ -171,9 +170,9 @@ def tiles_cmd(db: Path = typer.Option(..., "--db", help="DuckDB store file."),
               max_rows: int = typer.Option(200, "--max-rows", help="Rows shown in the table (all with --json)."),
               as_json: bool = typer.Option(False, "--json", help="Machine-readable output.")) -> None:
     """Tiles with a decision state: posterior, support, last seen, bounds (region metres and WGS84)."""
-    from mapstore.tiles import wgs84_bounds
     from changedet.cli.sqlshell import lock_down
     from mapstore.store import MapStore, StoreError
+    from mapstore.tiles import wgs84_bounds
 
     states = ("unchanged", "suspect", "changed", "patched")
     if state is not None and state not in states:

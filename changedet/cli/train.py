@@ -9,7 +9,6 @@ import typer
 
 from changedet.cli.app import app, echo_json, fail
 
-
 # ---- training and the model benchmark (issue 5) ----
 
 TRAIN_MODELS = ("priormaskmap", "hrmapnet", "noprior", "pgmapnet")
@@ -43,9 +42,9 @@ def train_cmd(
     as_json: bool = typer.Option(False, "--json"),
 ) -> None:
     """Train a model on the geography-split train set (resumes an interrupted run of the same --out)."""
-    from changedet.frames.model_zoo import parse_model, with_ablations
     import dataclasses
 
+    from changedet.frames.model_zoo import parse_model, with_ablations
     from changedet.training import RECIPES, STAGES, RunConfig, finish, run_training
 
     try:

@@ -55,6 +55,7 @@ from mapstore.elements import PED_CROSSING, MapElement
 from mapstore.store import MapStore
 from mapstore.versioning import Op
 
+
 @dataclass(frozen=True)
 class PatchConfig:
     fuse: FuseConfig = field(default_factory=FuseConfig)  # clustering / fusion (changedet.patches.fuse)
