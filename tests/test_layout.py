@@ -14,10 +14,11 @@ PKG = ROOT / "changedet"
 FLOORS = {"paths": 0, "frames": 1, "evidence": 2, "decide": 3, "patches": 4, "night": 5, "cli": 6}
 BESIDE = ("synth", "bench", "training")
 # what a stage may still take from beside the flow: frames reads real-sensor and SD-map input code that lives
-# with the scenario engine (the AV2 lidar adapter and pose table, the SD-map derivation and PGMapNet's input
-# rasters), because training renders the same inputs (docs/decisions.md, "Layout")
+# with the scenario engine (the AV2 lidar adapter and pose table, the SD-map derivation, PGMapNet's input
+# rasters and anchors), because training renders the same inputs (docs/decisions.md, "Layout")
 ALLOWED_BESIDE = {("frames.av2_logs", "synth.av2_lidar"), ("frames.av2_logs", "synth.drives"),
-                  ("frames.pg_source", "synth.pg_inputs"), ("frames.pg_source", "synth.sdmap")}
+                  ("frames.pg_source", "synth.pg_inputs"), ("frames.pg_source", "synth.sdmap"),
+                  ("frames.pg_source", "synth.sd_anchors")}
 
 
 def _module_name(path: Path) -> str:

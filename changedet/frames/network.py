@@ -85,7 +85,7 @@ def sensor_coverage(observed: np.ndarray, gap_cells: int) -> np.ndarray:
 
     square = np.ones((2 * gap_cells + 1, 2 * gap_cells + 1), dtype=bool)
     grown = ndimage.binary_dilation(observed, structure=square)
-    return ndimage.binary_erosion(grown, structure=square, border_value=1) | observed  # the frame edge erodes nothing
+    return ndimage.binary_erosion(grown, structure=square, border_value=1)  # the frame edge erodes nothing
 
 
 class FrameSource(Protocol):

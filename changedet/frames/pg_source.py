@@ -54,13 +54,8 @@ from changedet.frames.network import (
     ModelFrameSource,
 )
 from changedet.paths import ROOT
-from changedet.synth.pg_inputs import (  # the anchor helpers of changedet.synth.sd_anchors, re-exported
-    AnchorConfig,
-    PGInputConfig,
-    anchor_arrays,
-    sd_anchor_elements,
-    window_vectors,
-)
+from changedet.synth.pg_inputs import PGInputConfig
+from changedet.synth.sd_anchors import AnchorConfig, anchor_arrays, sd_anchor_elements, window_vectors
 from changedet.synth.sdmap import NO_OFFSET, SDMapConfig, derive_sd_roads
 from mapstore.elements import DIVIDER, Lane, MapElement, SDRoad
 from mapstore.window import WindowIndex

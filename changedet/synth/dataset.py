@@ -33,6 +33,7 @@ from changedet.paths import project_data_dir, shared_data_dir
 from changedet.synth.bias import TOPOLOGY_BIASES, LocalChangeConfig, biased_prior, local_prior, local_world
 from changedet.synth.drives import DriveConfig, plan_traversals
 from changedet.synth.procedural import ProceduralConfig, procedural_world
+from changedet.synth.sd_anchors import ANCHOR_KEYS
 from changedet.synth.segments import SegmentConfig, segment_world
 from changedet.synth.sensor import SensorConfig, dashed_flags, render_frame
 from changedet.synth.world import World
@@ -552,7 +553,7 @@ def _to_n_points(p: np.ndarray, n: int) -> np.ndarray:
 # keys that only some samples carry (PGMapNet's sd_raster (1, H, W), memory_raster (3, H, W) and its anchors
 # anchor_pts (A, P, 2), anchor_cls (A,), anchor_valid (A,), computed at batch time by changedet.synth.pg_inputs);
 # stacked when every sample has them
-OPTIONAL_KEYS: tuple[str, ...] = ("sd_raster", "memory_raster", "anchor_pts", "anchor_cls", "anchor_valid")
+OPTIONAL_KEYS: tuple[str, ...] = ("sd_raster", "memory_raster") + ANCHOR_KEYS
 
 
 def collate(samples: list[dict]) -> dict:

@@ -27,15 +27,15 @@ PGMapNet reads two rasters beside the sensor frame (models/pgmapnet.py), and the
 
 All are computed per sample from the cached base frames (poses, world names, true vectors) and
 never stored in the cache, so the cached shards of the running PriorMaskMap training stay valid.
-`PGFrameSet` is a FrameSet whose samples carry these keys; its batches are stacked by `collate_pg`
-(``changedet.synth.dataset.collate`` plus the anchor keys).
+`PGFrameSet` is a FrameSet whose samples carry these keys; ``changedet.synth.dataset.collate`` stacks them
+(its OPTIONAL_KEYS).
 """
 
 from __future__ import annotations
 
 import math
 import zlib
-from collections.abc import Iterator, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -47,13 +47,11 @@ from changedet.synth.dataset import (
     DatasetConfig,
     FrameSet,
     build_split,
-    collate,
     load_world,
     procedural_worlds,
     validation_maps,
 )
 from changedet.synth.sd_anchors import (
-    ANCHOR_KEYS,
     AnchorConfig,
     anchor_arrays,
     sd_anchor_elements,
@@ -175,16 +173,6 @@ def sd_shift_px(seed: int, max_shift_px: int) -> tuple[int, int]:
     return int(dr), int(dc)
 
 
-def collate_pg(samples: list[dict]) -> dict:
-    """PGMapNet samples -> the batch dict: `collate` plus the anchor keys (B, A, P, 2), (B, A), (B, A)
-    where every sample has them (each sample has the same number of slots)."""
-    batch = collate(samples)
-    for k in ANCHOR_KEYS:
-        if k not in batch and all(k in s for s in samples):
-            batch[k] = torch.from_numpy(np.stack([s[k] for s in samples]))
-    return batch
-
-
 @dataclass
 class PGFrameSet(FrameSet):
     """A FrameSet whose samples also carry sd_raster (1, H, W), memory_raster (3, H, W) and the anchors
@@ -221,25 +209,6 @@ class PGFrameSet(FrameSet):
         s.update(anchor_arrays(memory, sd_vecs, self.pg.anchors.slots, self.grid, n_points))
         return s
 
-    def batches(self, batch_size: int, shuffle: bool, epoch: int = 0) -> Iterator[dict]:
-        """FrameSet.batches, stacked by `collate_pg` (the anchor keys included)."""
-        order = np.random.default_rng([self.seed, epoch]).permutation(len(self)) if shuffle else np.arange(len(self))
-        for a in range(0, len(order), batch_size):
-            yield collate_pg([self.sample(int(i), epoch) for i in order[a : a + batch_size]])
-
-    def forever(self, batch_size: int, start_batch: int = 0) -> Iterator[dict]:
-        """FrameSet.forever (the same batch b for the same arguments), stacked by `collate_pg`."""
-        per_epoch = len(self) // batch_size
-        if per_epoch == 0:
-            raise ValueError(f"{len(self)} frames cannot fill one batch of {batch_size}")
-        b = start_batch
-        while True:
-            epoch, slot = divmod(b, per_epoch)
-            order = np.random.default_rng([self.seed, epoch]).permutation(len(self))
-            idx = order[slot * batch_size : (slot + 1) * batch_size]
-            yield collate_pg([self.sample(int(i), epoch) for i in idx])
-            b += 1
-
 
 def with_pg_inputs(fs: FrameSet, worlds: Sequence[World], training: bool, pg: PGInputConfig = PGInputConfig(),
                    sd_cfg: SDMapConfig = SDMapConfig()) -> PGFrameSet:
@@ -272,6 +241,5 @@ def build_pg_split(split: str, n_frames: int, seed: int, bias: str, training: bo
     return with_pg_inputs(fs, split_worlds(split), training, pg)
 
 
-__all__ = ["ANCHOR_KEYS", "MEMORY_MODES", "AnchorConfig", "PGFrameSet", "PGInputConfig", "SDLayer", "anchor_arrays",
-           "build_pg_split", "collate_pg", "sd_anchor_elements", "sd_shift_px", "simulated_memory",
-           "simulated_memory_vectors", "split_worlds", "window_vectors", "with_pg_inputs"]
+__all__ = ["MEMORY_MODES", "PGFrameSet", "PGInputConfig", "SDLayer", "build_pg_split", "sd_shift_px",
+           "simulated_memory", "simulated_memory_vectors", "split_worlds", "with_pg_inputs"]
