@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import shapely
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 from shapely.geometry import LineString, Polygon
 
@@ -118,6 +118,7 @@ def traversals(draw):
 
 @settings(max_examples=30, **SETTINGS)
 @given(obs=traversals())
+@example(obs=[ObservedVector("o0-q0", "log0", 1, Polygon([(0, 0), (0, 0), (0, 0), (0, 0)]))])  # a crossing with no area
 def test_fusion_never_crashes_and_outputs_sane_geometry(obs):
     fused = fuse(obs)
     logs = {o.log_id for o in obs}

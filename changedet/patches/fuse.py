@@ -206,6 +206,8 @@ def _fuse_crossings(members: list[ObservedVector], cfg: FuseConfig) -> list[Fuse
             poly = shapely.make_valid(poly)
             if not isinstance(poly, Polygon):
                 poly = Polygon(fused).convex_hull
+        if not isinstance(poly, Polygon) or poly.area <= 0:
+            continue  # outlines that collapse to a point or a line (degenerate observations) are no crossing
         out.append(FusedElement(cls=PED_CROSSING, geom=poly, support=len(per_log), logs=sorted(per_log),
                                 obs_ids=sorted(m.obs_id for m in c),
                                 score=float(np.mean([m.score for m in c])),
