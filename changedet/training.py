@@ -68,6 +68,7 @@ class Recipe:
     pace_tolerance_cells: int = 0  # models.pace.tolerant_pace_labels; 0 and 0 = the paper's Eq. 2
     pace_ignore_cells: int = 0
     pace_err_weight: float = 1.0  # ModelConfig.pace_err_weight
+    pg: PGInputConfig = PGInputConfig()  # PGMapNet's training memory (validation: always the default simulation)
 
 
 RECIPES: dict[str, Recipe] = {
@@ -82,7 +83,10 @@ RECIPES: dict[str, Recipe] = {
     # re-stripings on held-out frames and none of a scenario's, where the prior is a clean old map)
     "nightly": Recipe("nightly", DatasetConfig(prior_mix="nightly", train_worlds=NIGHTLY_WORLDS,
                                                train_world_weights=NIGHTLY_WORLD_WEIGHTS,
-                                               nightly=NightlyPriorMix(world_side=1.0)), 1, 1, 4.0),
+                                               nightly=NightlyPriorMix(world_side=1.0)), 1, 1, 4.0,
+                      # PGMapNet: the first night (no memory) in 40 % of the samples, and a memory with the
+                      # errors of the store's fused predictions (part-seen lines, lines drawn a lane off)
+                      PGInputConfig(mem_p_empty=0.4, mem_p_cut=0.3, mem_p_spurious=0.1)),
 }
 
 
@@ -196,7 +200,7 @@ def run_training(config: str = "tiny", variant: str = "priormaskmap", out: Path 
                                                             init_meta.get("training_time_s", 0.0)) + res.elapsed_s, 1)
     save_weights(model, out, meta)
     if do_validate:
-        val = validate(out, run, data_cfg, pg_cfg=pg_cfg)
+        val = validate(out, run, data_cfg)  # PGMapNet: the default memory simulation, for every recipe alike
         meta["validation"] = {"bias": "mixed", "frames": val["frames"], "AP": summary_row(val),
                               "mAP": round(100 * val["mAP"], 2), "frames_per_s": val.get("frames_per_s")}
         save_weights(model, out, meta)

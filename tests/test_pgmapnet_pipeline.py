@@ -16,7 +16,7 @@ torch.set_num_threads(1)
 
 from changedet.frames import model_zoo as Z
 from changedet.synth.dataset import FrameSet, cached_frames, collate, load_world
-from changedet.synth.pg_inputs import PGInputConfig, simulated_memory, with_pg_inputs
+from changedet.synth.pg_inputs import PGInputConfig, simulated_memory, simulated_memory_vectors, with_pg_inputs
 from models.bev import DEFAULT_GRID
 from models.pgmapnet_config import tiny as pg_tiny
 from models.train import TrainConfig
@@ -90,6 +90,27 @@ def test_simulated_memory(frames):
     assert all(o < 0.95 for o in overlap) and max(overlap) > 0.2  # shifted and thinned, still the same map
     with pytest.raises(ValueError, match="eval_memory"):
         PGInputConfig(eval_memory="sometimes")
+
+
+def test_simulated_memory_has_the_stores_errors(frames):
+    """Part-seen lines are shorter, spurious lines lie beside a true one, and only training has empty memories."""
+    truth = frames.true_vectors(0)
+    exact = PGInputConfig(mem_p_empty=0.0, mem_p_drop=0.0, mem_shift_m=0.0, mem_rot_deg=0.0, mem_vector_sigma_m=0.0)
+    length = lambda p: float(np.hypot(*np.diff(p, axis=0).T).sum())  # noqa: E731
+    cut = simulated_memory_vectors(truth, np.random.default_rng(1), replace(exact, mem_p_cut=1.0, mem_cut_keep=0.5))
+    assert len(cut) == len(truth)
+    for (_, p), (_, q) in zip(truth, cut):
+        assert 0.5 * length(p) - 1e-6 <= length(q) <= length(p) + 1e-6
+    assert any(length(q) < 0.95 * length(p) for (_, p), (_, q) in zip(truth, cut))
+    spur = simulated_memory_vectors(truth, np.random.default_rng(2), replace(exact, mem_p_spurious=1.0))
+    assert len(spur) == 2 * len(truth)
+    for (c, p), (c2, q), (c3, r) in zip(truth, spur[0::2], spur[1::2]):
+        assert c == c2 == c3 and np.allclose(p, q)
+        off = np.linalg.norm(r - q, axis=1)
+        assert np.all(off >= 1.0 - 1e-6) and np.all(off <= 3.5 + 1e-6)  # a copy 1-3.5 m sideways
+    always_empty = replace(exact, mem_p_empty=1.0)
+    assert simulated_memory_vectors(truth, np.random.default_rng(3), always_empty, training=True) == []
+    assert len(simulated_memory_vectors(truth, np.random.default_rng(3), always_empty, training=False)) == len(truth)
 
 
 def test_default_grid_keeps_the_cache_key(home, world):

@@ -68,7 +68,7 @@ def train_cmd(
         meta = finish(out, run) if finish_only else run_training(config, model, out, steps, minutes, run,
                                                                  data_cfg=data_cfg, do_validate=not no_validate,
                                                                  range_name=range_name, init=init, stage=stage,
-                                                                 pace_labels=labels, device=device)
+                                                                 pace_labels=labels, device=device, pg_cfg=rec.pg)
     except ValueError as e:
         fail(str(e))
     if as_json:

@@ -16,8 +16,14 @@ PGMapNet reads two rasters beside the sensor frame (models/pgmapnet.py), and the
   vector is missing with probability ``mem_p_drop`` (not predicted before, or a change since),
   the whole memory is displaced by one rigid transform (localisation error between traversals:
   a shift of up to ``mem_shift_m`` and a turn of up to ``mem_rot_deg``) and each vector by its own
-  small offset (``mem_vector_sigma_m``, prediction noise). Evaluation uses the same simulation,
-  seeded per frame (``eval_memory="simulated"``), or none at all (``"none"``).
+  small offset (``mem_vector_sigma_m``, prediction noise). The store's memory is made of the fleet's
+  fused predictions, so it also has their two other errors: a vector seen only in part (with
+  probability ``mem_p_cut`` only a random stretch of ``mem_cut_keep`` to all of its length survives:
+  the drive turned off, the line was hidden) and a line drawn where there is none (with probability
+  ``mem_p_spurious`` a kept vector gets a copy ``mem_spurious_m`` sideways: a lane line drawn one lane
+  off, a kerb at the wrong edge). Evaluation uses the same simulation, seeded per frame
+  (``eval_memory="simulated"``: always a memory, "SD map + one earlier night"), or none at all
+  (``"none"``: the first night); ``mem_p_empty`` applies to training samples only.
 
 * ``anchor_pts (A, P, 2)``, ``anchor_cls (A,)``, ``anchor_valid (A,)``: candidate vectors the anchored
   PGMapNet (``PGMapNetConfig.use_anchors``) starts its first queries at (changedet.synth.sd_anchors):
@@ -80,13 +86,17 @@ class PGInputConfig:
     mem_shift_m: float = 1.0  # ours: localisation error between traversals, metres (disc radius)
     mem_rot_deg: float = 1.0  # ours: heading error between traversals, degrees
     mem_vector_sigma_m: float = 0.15  # ours: per-vector prediction error, metres (std per axis)
+    mem_p_cut: float = 0.0  # ours: each kept vector only seen in part with this probability
+    mem_cut_keep: float = 0.4  # ours: a part-seen vector keeps a random stretch of this share to all of it
+    mem_p_spurious: float = 0.0  # ours: each kept vector gets a spurious sideways copy with this probability
+    mem_spurious_m: tuple[float, float] = (1.0, 3.5)  # ours: how far sideways a spurious copy lies (m)
     eval_memory: str = "simulated"  # memory at evaluation: "simulated" (as above, seeded) or "none"
     anchors: AnchorConfig = field(default_factory=AnchorConfig)  # SD / memory anchors of the anchored PGMapNet (sd_anchors)
 
     def __post_init__(self) -> None:
         if self.eval_memory not in MEMORY_MODES:
             raise ValueError(f"PGInputConfig.eval_memory must be one of {MEMORY_MODES}, got {self.eval_memory!r}")
-        for name in ("mem_p_empty", "mem_p_drop"):
+        for name in ("mem_p_empty", "mem_p_drop", "mem_p_cut", "mem_p_spurious", "mem_cut_keep"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise ValueError(f"PGInputConfig.{name} must be in [0, 1], got {getattr(self, name)}")
 
@@ -140,11 +150,30 @@ class SDLayer:
         return window_vectors(self._anchor_index[key], pose, n_points, cfg.min_anchor_m)
 
 
+def _stretch(p: np.ndarray, lo: float, hi: float) -> np.ndarray:
+    """The part of polyline p (P, 2) between arc-length shares lo < hi, resampled to P points."""
+    seg = np.hypot(*np.diff(p, axis=0).T)
+    s = np.concatenate([[0.0], np.cumsum(seg)])
+    if s[-1] <= 0:
+        return p
+    t = np.linspace(lo * s[-1], hi * s[-1], len(p))
+    return np.stack([np.interp(t, s, p[:, 0]), np.interp(t, s, p[:, 1])], axis=-1)
+
+
+def _sideways(p: np.ndarray, d: float) -> np.ndarray:
+    """Polyline p (P, 2) moved d metres to its left (along the normal of its chord)."""
+    chord = p[-1] - p[0]
+    n = float(np.hypot(*chord))
+    if n <= 0:
+        return p
+    return p + d * np.array([-chord[1], chord[0]]) / n
+
+
 def simulated_memory_vectors(truth: Sequence[tuple[int, np.ndarray]], rng: np.random.Generator,
-                             cfg: PGInputConfig) -> list[tuple[int, np.ndarray]]:
+                             cfg: PGInputConfig, training: bool = True) -> list[tuple[int, np.ndarray]]:
     """True ego vectors [(cls, (P, 2) m)] -> the memory's vectors [(cls, (P, 2) m)], degraded (module doc);
-    [] for a sample without memory."""
-    if rng.uniform() < cfg.mem_p_empty:
+    [] for a training sample without memory (evaluation samples always have one)."""
+    if rng.uniform() < cfg.mem_p_empty and training:
         return []
     ang = math.radians(rng.uniform(-cfg.mem_rot_deg, cfg.mem_rot_deg))
     r, a = cfg.mem_shift_m * math.sqrt(rng.uniform()), rng.uniform(0.0, 2.0 * math.pi)
@@ -155,7 +184,15 @@ def simulated_memory_vectors(truth: Sequence[tuple[int, np.ndarray]], rng: np.ra
         noise = rng.normal(0.0, cfg.mem_vector_sigma_m, 2)
         if rng.uniform() < cfg.mem_p_drop:
             continue
-        kept.append((int(c), np.asarray(p, np.float64) @ rot.T + shift + noise))
+        q = np.asarray(p, np.float64) @ rot.T + shift + noise
+        if cfg.mem_p_cut > 0 and rng.uniform() < cfg.mem_p_cut:
+            keep = rng.uniform(cfg.mem_cut_keep, 1.0)
+            lo = rng.uniform(0.0, 1.0 - keep)
+            q = _stretch(q, lo, lo + keep)
+        kept.append((int(c), q))
+        if cfg.mem_p_spurious > 0 and rng.uniform() < cfg.mem_p_spurious:
+            d = rng.uniform(*cfg.mem_spurious_m) * (1.0 if rng.uniform() < 0.5 else -1.0)
+            kept.append((int(c), _sideways(q, d)))
     return kept
 
 
@@ -199,7 +236,7 @@ class PGFrameSet(FrameSet):
         memory: list[tuple[int, np.ndarray]] = []
         if self.training or self.pg.eval_memory == "simulated":
             rng = np.random.default_rng([self.seed, epoch, i, _MEM_STREAM])
-            memory = simulated_memory_vectors(f.true_vectors(i), rng, self.pg)
+            memory = simulated_memory_vectors(f.true_vectors(i), rng, self.pg, self.training)
         s["memory_raster"] = rasterize(memory, self.grid).astype(np.float32)  # (3, H, W), zeros: none
         n_points = self.cfg.num_points
         sd_vecs = self.sd.anchors(str(f.world[i]), f.poses[i], n_points, self.pg.anchors)
@@ -221,11 +258,13 @@ def with_pg_inputs(fs: FrameSet, worlds: Sequence[World], training: bool, pg: PG
     return PGFrameSet(fs.frames, fs.bias, fs.seed, fs.cfg, fs.grid, sd=sd, pg=pg, training=training)
 
 
-def split_worlds(split: str, data_dir: Path | None = None) -> list[World]:
-    """The worlds of the train split (OSM-generated + procedural) or the val split (the real maps)."""
+def split_worlds(split: str, data_dir: Path | None = None,
+                 train_worlds: Sequence[str] = TRAIN_WORLDS) -> list[World]:
+    """The worlds of the train split (train_worlds: OSM-generated + procedural, as
+    DatasetConfig.train_worlds) or the val split (the real maps)."""
     if split == "train":
         out = []
-        for name in TRAIN_WORLDS:
+        for name in train_worlds:
             out.extend(procedural_worlds() if name == "procedural" else [load_world(name)])
         return out
     if split == "val":
@@ -238,7 +277,7 @@ def build_pg_split(split: str, n_frames: int, seed: int, bias: str, training: bo
                    progress: bool = False) -> PGFrameSet:
     """build_split plus the SD layer of the split's worlds (see build_split for the arguments)."""
     fs = build_split(split, n_frames, seed, bias, data_cfg, progress=progress, grid=grid)
-    return with_pg_inputs(fs, split_worlds(split), training, pg)
+    return with_pg_inputs(fs, split_worlds(split, train_worlds=data_cfg.train_worlds), training, pg)
 
 
 __all__ = ["MEMORY_MODES", "PGFrameSet", "PGInputConfig", "SDLayer", "build_pg_split", "sd_shift_px",

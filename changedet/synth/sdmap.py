@@ -156,17 +156,18 @@ def _road_centres(pts: np.ndarray, tan: np.ndarray, owner: np.ndarray, cfg: SDMa
 def _pieces(centres: np.ndarray, counts: np.ndarray, owner: np.ndarray, lengths: np.ndarray,
             cfg: SDMapConfig) -> list[tuple[np.ndarray, int]]:
     """Road pieces (P, 2) with their lane count: each lane's centre curve minus what is already taken."""
-    taken: list[np.ndarray] = []
+    order = np.argsort(-lengths, kind="stable")  # longest lane first
+    rank = np.empty(len(lengths), np.int64)
+    rank[order] = np.arange(len(order))
+    tree = cKDTree(centres)  # one tree: a point is taken when a lane earlier in the order lies within dedupe_m
+    by_owner = np.argsort(owner, kind="stable")  # point indices grouped by lane, each group in curve order
+    starts = np.searchsorted(owner[by_owner], np.arange(len(lengths) + 1))
     out = []
-    for k in np.argsort(-lengths, kind="stable"):
-        idx = np.flatnonzero(owner == k)
+    for k in order:
+        idx = by_owner[starts[k]:starts[k + 1]]
         c = centres[idx]
-        if taken:
-            dist, _ = cKDTree(np.concatenate(taken)).query(c)
-            free = dist > cfg.dedupe_m
-        else:
-            free = np.ones(len(c), bool)
-        taken.append(c)
+        near = tree.query_ball_point(c, cfg.dedupe_m)
+        free = np.array([not np.any(rank[owner[np.asarray(nb, np.int64)]] < rank[k]) for nb in near], bool)
         j = 0
         while j < len(c):
             if not free[j]:
