@@ -41,6 +41,7 @@ from changedet.evidence.traversal import EvidenceConfig, TraversalEvidence
 from changedet.frames.logs import META_FILE, REAL_SENSOR_KINDS, LogError, read_log
 from changedet.frames.network import InferConfig
 from changedet.frames.snapshot import PriorSnapshot
+from changedet.patches.bootstrap import BootstrapConfig, bootstrap_tiles, bootstrap_vet
 from changedet.patches.build import PatchConfig, build_patches, patch_config_for_source
 from changedet.patches.lifecycle import apply_patch, list_patches, patch_summary
 from changedet.patches.vet import VetConfig, vet_candidates
@@ -60,6 +61,7 @@ class NightConfig:
     decision: DecisionConfig = field(default_factory=DecisionConfig)
     patch: PatchConfig = field(default_factory=PatchConfig)
     vet: VetConfig = field(default_factory=VetConfig)
+    bootstrap: BootstrapConfig = field(default_factory=BootstrapConfig)  # regions with no HD map yet
 
     @classmethod
     def for_source(cls, name: str, auto_apply: bool = False) -> NightConfig:
@@ -312,11 +314,14 @@ def update_region(store, region: str, config: NightConfig = NightConfig(), new_l
     Decisions, patches and vetting commit in ONE transaction, so a crash leaves all or none of them
     and `regions_to_update` sees the region undecided on the next night."""
     upd = RegionUpdate(region, store.current_version(region), store.current_version(region), new_logs)
+    boot = store.is_bootstrap(region)  # no HD map but the fleet's: every well-observed tile is patched
+    vet_cfg = bootstrap_vet(config.vet, config.bootstrap) if boot else config.vet
     with store.transaction():
         if new_logs:
             decide_tiles(store, region, config.decision)
-            upd.built = [p.patch_id for p in build_patches(store, region, config.patch)]
-        upd.vetted = {p.patch_id: p.status for p in vet_candidates(store, region, config.vet)}
+            tiles = bootstrap_tiles(store, region, config.bootstrap) if boot else None
+            upd.built = [p.patch_id for p in build_patches(store, region, config.patch, tile_ids=tiles)]
+        upd.vetted = {p.patch_id: p.status for p in vet_candidates(store, region, vet_cfg)}
     if config.auto_apply:
         for p in list_patches(store, region, "approved"):
             try:

@@ -46,7 +46,7 @@ from prefect.cache_policies import NO_CACHE
 from changedet import night
 from changedet.frames.network import FrameSourceError, ModelFrameSource
 from changedet.frames.snapshot import PriorSnapshot
-from changedet.frames.sources import make_source
+from changedet.frames.sources import make_source, model_for_run
 from changedet.paths import project_data_dir
 from flows.runners import make_task_runner
 from mapstore.store import MapStore
@@ -167,17 +167,18 @@ def nightly(db: str, logs: str, runner: str = "thread", workers: int | None = No
     t_start = time.perf_counter()
     started = datetime.now(UTC)
     out_dir = Path(out) if out else default_out()
-    source = make_source(frames, model, seed)
-    config = night.NightConfig.for_source(source.name, auto_apply=auto_apply)  # decisions fit the source's noise
-    if isinstance(source, ModelFrameSource):
-        source.check()  # a missing checkpoint fails the run before any log is touched
     timings: dict[str, float] = {}
     with MapStore.open(db, wait_s=wait_s) as store:
         t = time.perf_counter()
         disc = night.discover_logs(store, logs)
+        regions = sorted({p.region for p in disc.pending})
+        # a region with no HD map yet is mapped from PGMapNet's vectors unless --model says otherwise
+        source = make_source(frames, model_for_run(frames, model, any(store.is_bootstrap(r) for r in regions)), seed)
+        config = night.NightConfig.for_source(source.name, auto_apply=auto_apply)  # decisions fit the source's noise
+        if isinstance(source, ModelFrameSource):
+            source.check()  # a missing checkpoint fails the run before any log is touched
         for log_id, region, reason in disc.quarantine:
             night.quarantine_log(store, log_id, region, reason)
-        regions = sorted({p.region for p in disc.pending})
         priors = {r: PriorSnapshot.from_store(store, r, context=source.needs_context) for r in regions}
         timings["discover"] = time.perf_counter() - t
         _progress(f"nightly: {disc.found} log folders, {len(disc.pending)} new, {disc.known} already known")

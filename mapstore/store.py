@@ -633,6 +633,14 @@ class MapStore:
             out[CLASS_NAMES[int(c)]] = int(n)
         return out
 
+    def is_bootstrap(self, region: str) -> bool:
+        """True for a region that has an SD road layer and no imported HD element (`import osm --sd-only`):
+        its HD map is the one the nightly flow builds from the drives (changedet.patches.bootstrap)."""
+        if self._region_or_none(region) is None:
+            return False
+        n_roads, n_imported = self.con.execute(sql_files.query("region_bootstrap"), {"region": region}).fetchone()
+        return int(n_roads) > 0 and int(n_imported) == 0
+
     def lanes(self, region: str, bbox: tuple[float, float, float, float] | None = None) -> list[Lane]:
         self.get_region(region)
         where, params = _bbox_filter(bbox)

@@ -218,14 +218,11 @@ def test_checkpoints_before_anchors_load_unanchored(tmp_path):
     ck = torch.load(path, weights_only=False)
     del ck["model_config"]["use_anchors"], ck["model_config"]["num_anchors"], ck["model_config"]["anchor_cls_logit"]
     torch.save(ck, path)  # as written before the fields existed
-    model, spec, _ = Z.load_network(path, expect="pgmapnet")
-    assert spec.cfg.use_anchors is False and model.anchor_proj is None
+    model, spec, _ = Z.load_network(path, expect="pgmapnet-noanchor")  # the paper's free queries: the ablation row
+    assert spec.cfg.use_anchors is False and model.anchor_proj is None and spec.name == "pgmapnet-noanchor"
     assert not any(k.startswith("anchor_") for k in model.state_dict())
-    from changedet.frames.pg_source import DEFAULT_PG_CHECKPOINT
-
-    if DEFAULT_PG_CHECKPOINT.exists():  # the shipped checkpoint: the paper's free queries
-        shipped, _, _ = Z.load_network(DEFAULT_PG_CHECKPOINT, expect="pgmapnet")
-        assert shipped.cfg.use_anchors is False
+    with pytest.raises(ValueError, match="pgmapnet-noanchor"):
+        Z.load_network(path, expect="pgmapnet")
 
 
 def test_night_context_gives_anchors_observations_first():

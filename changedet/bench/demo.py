@@ -35,6 +35,7 @@ from rich.console import Console
 from rich.table import Table
 
 from changedet.bench import metrics
+from changedet.bench.bootstrap import BootstrapRunConfig, run_bootstrap
 from changedet.frames.sources import default_source_kind
 from changedet.paths import project_data_dir
 from changedet.synth.drives import DriveConfig
@@ -347,4 +348,33 @@ def _results(res: DemoResult, scenario, detected_after: list[set[int]], cfg: Dem
         con.print("  review pages: none (no patch was built)")
 
 
-__all__ = ["DemoConfig", "DemoResult", "area_error", "run_demo"]
+@dataclass(frozen=True)
+class BootstrapDemoConfig:
+    """`changedet demo --bootstrap`: the demo's Helsinki with its OSM road layer and no HD map (ours)."""
+
+    source: str = DemoConfig.source
+    region: str = DemoConfig.region
+    extent_m: float = 300.0  # smaller than the change demo's square: 8 drives a night cover its streets 3x
+    run: BootstrapRunConfig = BootstrapRunConfig(seed=DemoConfig.seed)
+
+
+def run_bootstrap_demo(night_runner: NightRunner, out: str | Path | None = None, model: str | None = None,
+                       cfg: BootstrapDemoConfig = BootstrapDemoConfig(), console: Console | None = None) -> dict[str, Any]:
+    """Map the demo's Helsinki square from its SD layer and three nights of drives (changedet.bench.bootstrap),
+    into `out` (default <project data>/demo-bootstrap); returns run_bootstrap's result."""
+    from changedet.synth.osm_world import OSMWorldConfig, build_osm_world
+
+    con = console or Console()
+    out = Path(out) if out is not None else project_data_dir() / "demo-bootstrap"
+    with con.status(f"building the true world from {cfg.source} ({cfg.extent_m:.0f} m square) ..."):
+        region, world = build_osm_world(cfg.source, cfg.region, OSMWorldConfig(extent_m=cfg.extent_m))
+    truth = ImportResult(region, world.elements, world.lanes, world.sd_roads,
+                         source=f"{cfg.source} (demo, {cfg.extent_m:.0f} m)")
+    res = run_bootstrap(night_runner, truth, out, cfg.run, model=model, console=con)
+    con.print(f"[bold]where things are[/]: store {out / 'bootstrap.duckdb'} (changedet export --db ... to GeoJSON), "
+              f"nightly reports {out / 'runs'}/night-*/report.md")
+    con.print(f"[bold green]bootstrap demo finished in {res['seconds']:.0f} s[/]")
+    return res
+
+
+__all__ = ["BootstrapDemoConfig", "DemoConfig", "DemoResult", "area_error", "run_bootstrap_demo", "run_demo"]

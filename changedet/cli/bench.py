@@ -163,6 +163,43 @@ def bench_changes_cmd(
         typer.echo(f"  target {name}: {r['value']} {r['target']} -> {verdict}")
 
 
+@bench_app.command("bootstrap")
+def bench_bootstrap_cmd(
+    map_path: str = typer.Option(..., "--map", help="The true world: AV2 log folder / map JSON, Lanelet2 .osm, GeoJSON, "
+                                 "osm:helsinki|osm:PATH, procedural[:k]. The store gets its SD layer only."),
+    nights: int = typer.Option(3, "--nights", help="Nights of drives (one nightly run each)."),
+    drives: int = typer.Option(8, "--drives", help="Random drives a night."),
+    duration: float = typer.Option(30.0, "--duration", help="Seconds per drive (2 frames a second)."),
+    seed: int = typer.Option(0, "--seed"),
+    model: Optional[str] = typer.Option(None, "--model", help="pgmapnet:PATH for another PGMapNet checkpoint "
+                                        "(default: the shipped one)."),
+    out: Optional[Path] = typer.Option(None, "--out", help="Folder for the store, logs and truth (default: a temporary one)."),
+    verbose: bool = typer.Option(False, "--verbose", help="Show Prefect's own logs."),
+    as_json: bool = typer.Option(False, "--json"),
+) -> None:
+    """Map a region with no HD map from its SD layer and nights of drives; the map's mAP against the truth each night."""
+    import tempfile
+
+    from rich.console import Console
+
+    from changedet.bench.bootstrap import BootstrapRunConfig, run_bootstrap
+    from changedet.bench.changes import read_map_source
+    from changedet.cli.app import _quiet_prefect
+    from changedet.frames.network import FrameSourceError
+    from flows.nightly import run_nightly
+
+    _quiet_prefect(verbose)
+    try:
+        cfg = BootstrapRunConfig(nights=nights, drives_per_night=drives, duration_s=duration, seed=seed)
+        truth = read_map_source(map_path, "bootstrap")
+        with tempfile.TemporaryDirectory(prefix="changedet-bootstrap-") as tmp:
+            res = run_bootstrap(run_nightly, truth, out or tmp, cfg, model=model, console=Console(stderr=True, quiet=as_json))
+    except (ValueError, FileNotFoundError, FrameSourceError) as e:
+        fail(str(e))
+    if as_json:
+        echo_json(res)
+
+
 @bench_app.command("pictures")
 def bench_pictures_cmd(
     checkpoint: Optional[Path] = typer.Option(None, "--checkpoint", help="PriorMaskMap checkpoint "

@@ -217,6 +217,8 @@ def demo_cmd(out: Optional[Path] = typer.Option(None, "--out", help="Demo folder
                                                   "the shipped checkpoint exists)."),
              model: Optional[Path] = typer.Option(None, "--model", help="Checkpoint (default: the shipped one)."),
              verbose: bool = typer.Option(False, "--verbose", help="Show Prefect's own logs."),
+             bootstrap: bool = typer.Option(False, "--bootstrap", help="The other demo: Helsinki with no HD map, only "
+                                            "its OSM road layer; three nights of drives map it (PGMapNet)."),
              as_json: bool = typer.Option(False, "--json", help="Print the demo's results as JSON at the end.")) -> None:
     """The built-in demo: Helsinki from OpenStreetMap, real-world changes, several nights of drives, the nightly flow."""
     _quiet_prefect(verbose)
@@ -224,6 +226,21 @@ def demo_cmd(out: Optional[Path] = typer.Option(None, "--out", help="Demo folder
     from changedet.frames.network import FRAME_SOURCES, FrameSourceError
     from flows.nightly import run_nightly
 
+    if bootstrap:
+        from rich.console import Console
+
+        from changedet.bench.demo import run_bootstrap_demo
+
+        if frames == "oracle":
+            fail("--bootstrap maps the region from PGMapNet's vectors: it needs --frames model")
+        try:
+            res = run_bootstrap_demo(run_nightly, out=out, model=None if model is None else f"pgmapnet:{model}",
+                                     console=Console(stderr=as_json))
+        except FrameSourceError as e:
+            fail(str(e))
+        if as_json:
+            echo_json(res)
+        return
     if frames is not None and frames not in FRAME_SOURCES:
         fail(f"--frames must be one of {', '.join(FRAME_SOURCES)}, got {frames!r}")
     try:

@@ -18,7 +18,7 @@ TRAIN_MODELS = ("priormaskmap", "hrmapnet", "noprior", "pgmapnet")
 def train_cmd(
     config: str = typer.Option("tiny", "--config", help="Model config: tiny | paper."),
     model: str = typer.Option("priormaskmap", "--model", help="priormaskmap | hrmapnet | noprior | pgmapnet, or an "
-                              "ablation: priormaskmap-{novec,noscp,nocrm}, pgmapnet-{nosd,nomem,nossm} (combinable)."),
+                              "ablation: priormaskmap-{novec,noscp,nocrm}, pgmapnet-{nosd,nomem,nossm,noanchor} (combinable)."),
     out: Path = typer.Option(..., "--out", help="Checkpoint to write (weights + config; JSON, loss CSV/PNG beside)."),
     no_vector_prior: bool = typer.Option(False, "--no-vector-prior", help="PriorMaskMap ablation: no DPQG vector prior."),
     no_scp: bool = typer.Option(False, "--no-scp", help="PriorMaskMap ablation: no spatial confidence propagation."),

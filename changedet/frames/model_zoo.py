@@ -5,9 +5,12 @@ A model name is a base name plus ablation suffixes, joined by "-":
   priormaskmap[-novec][-noscp][-nocrm]   PriorMaskMap; paper Table 4 ablations switch off the DPQG
                                          vector prior, spatial confidence propagation, the CRM
   hrmapnet, noprior                      the baselines (models/config.py variants)
-  pgmapnet[-nosd][-nomem][-nossm]        PGMapNet; its paper's Table 2: without the SD-map fusion, the
+  pgmapnet[-nosd][-nomem][-nossm][-noanchor]
+                                         PGMapNet; its paper's Table 2: without the SD-map fusion, the
                                          global map memory, the multi-point SSM decoder (attention
                                          decoder instead). pgmapnet-nosd-nomem-nossm is the baseline row.
+                                         -noanchor: learned queries, as the paper (ours: anchored at the
+                                         memory's and the SD roads' candidate vectors; changedet.synth.sd_anchors)
 
 Suffixes are written in the order above (``canonical_name``). A checkpoint records its model in
 ``meta["model"]`` and ``meta["family"]`` (written by changedet.training); the name is also
@@ -39,7 +42,8 @@ PG_BASE = "pgmapnet"
 BASE_MODELS = PMM_BASES + (PG_BASE,)
 # suffix -> the config flag it switches off, in canonical order
 PMM_ABLATIONS: dict[str, str] = {"novec": "use_vector_prior", "noscp": "use_scp", "nocrm": "use_crm"}
-PG_ABLATIONS: dict[str, str] = {"nosd": "use_sd", "nomem": "use_global_memory", "nossm": "use_ssm_decoder"}
+PG_ABLATIONS: dict[str, str] = {"nosd": "use_sd", "nomem": "use_global_memory", "nossm": "use_ssm_decoder",
+                                "noanchor": "use_anchors"}
 DEFAULT_RANGE = "60x30"
 # the named ablations of the two papers' tables (for help texts and benchmarks)
 PMM_TABLE4 = ("priormaskmap", "priormaskmap-novec", "priormaskmap-noscp", "priormaskmap-nocrm")

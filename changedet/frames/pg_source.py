@@ -16,7 +16,9 @@ network's own grid (`changedet.frames.model_zoo.network_grid`) from the region's
 * ``memory_raster (3, H, W)``: the global map memory, i.e. what the fleet predicted here before: the
   store's ``observations`` (one local map per ingested drive log) around the pose, in the ego frame,
   drawn one channel per class as the training simulation draws them
-  (`changedet.synth.pg_inputs.simulated_memory`). Zeros where nothing was observed yet.
+  (`changedet.synth.pg_inputs.simulated_memory`). Zeros where nothing was observed yet. In a region
+  with no HD map but the fleet's (`MapStore.is_bootstrap`, changedet.patches.bootstrap) the memory is
+  that map: the fused, vetted vectors of the earlier nights, one copy of each element as in training.
 * anchors, for an anchored PGMapNet (``use_anchors``): ``anchor_pts (A, P, 2)``, ``anchor_cls (A,)``,
   ``anchor_valid (A,)`` with A = the network's ``num_anchors``: the same observations around the pose as
   vectors first, then the SD roads (the store's or the derived ones) offset into candidate boundaries
@@ -115,6 +117,8 @@ class RegionContext:
         """Read the region's SD roads (its lanes when it has none) and every observation (cheap: rows only)."""
         roads = store.sd_roads(region)
         lanes = [] if roads else store.lanes(region)
+        if store.is_bootstrap(region):  # the map the nights so far made is the memory (none on the first night)
+            return cls(region, roads, lanes, store.elements(region), config)
         rows = store.con.execute(sql_files.query("pg_memory_observations"), {"region": region}).fetchall()
         obs = [MapElement(id=str(r[0]), cls=int(r[2]), geom=shapely.from_wkb(r[3]),
                           attrs={"log_id": r[1], "score": None if r[4] is None else float(r[4])})

@@ -11,7 +11,7 @@ from changedet.frames.network import (
     ModelFrameSource,
     OracleFrameSource,
 )
-from changedet.frames.pg_source import PGFrameSource, parse_pg_spec
+from changedet.frames.pg_source import PG_SPEC, PGFrameSource, parse_pg_spec
 
 
 def make_source(kind: str, checkpoint: str | Path | None = None, seed: int = 0) -> FrameSource:
@@ -30,9 +30,17 @@ def make_source(kind: str, checkpoint: str | Path | None = None, seed: int = 0) 
     raise ValueError(f"unknown frame source {kind!r}; expected one of {', '.join(FRAME_SOURCES)}")
 
 
+def model_for_run(kind: str, checkpoint: str | Path | None, bootstrap: bool) -> str | Path | None:
+    """The --model of a run: as given; with none given, PGMapNet's vectors ("pgmapnet") when the run's
+    regions include one with no HD map yet (`MapStore.is_bootstrap`: its map is drawn from the vectors)."""
+    if kind == "model" and checkpoint is None and bootstrap:
+        return PG_SPEC
+    return checkpoint
+
+
 def default_source_kind() -> str:
     """"model" when the shipped checkpoint exists, else "oracle" (the demo's fallback)."""
     return "model" if DEFAULT_CHECKPOINT.is_file() else "oracle"
 
 
-__all__ = ["default_source_kind", "make_source"]
+__all__ = ["default_source_kind", "make_source", "model_for_run"]

@@ -509,14 +509,16 @@ def refresh_tile_wgs84(store: MapStore, region: str) -> int:
     return len(missing)
 
 
-def build_patches(store: MapStore, region: str, cfg: PatchConfig = PatchConfig()) -> list[Patch]:
+def build_patches(store: MapStore, region: str, cfg: PatchConfig = PatchConfig(),
+                  tile_ids: list[int] | None = None) -> list[Patch]:
     """Candidate patches for every connected group of changed tiles; written to `patches` (one transaction).
 
-    Returns the patches written now (a group whose identical patch is already stored is skipped). Pending
-    patches that share tiles with a new one are marked rejected ("superseded by ...")."""
+    tile_ids: the tiles to patch instead of the changed ones (a bootstrap region's observed tiles,
+    changedet.patches.bootstrap). Returns the patches written now (a group whose identical patch is already
+    stored is skipped). Pending patches that share tiles with a new one are marked rejected ("superseded by ...")."""
     store.get_region(region)
     marks = ", ".join("?" * len(cfg.changed_states))
-    changed = [int(r[0]) for r in store.con.execute(
+    changed = sorted(int(t) for t in tile_ids) if tile_ids is not None else [int(r[0]) for r in store.con.execute(
         f"SELECT tile_id FROM tile_state WHERE region = ? AND state IN ({marks}) ORDER BY tile_id",
         [region, *cfg.changed_states]).fetchall()]
     out = []

@@ -42,6 +42,7 @@ class VetConfig:
     continuity_tol_m: float = 1.0  # end points this close to other map geometry are connected (= snap_tol_m)
     max_retire_share: float = 0.5  # retiring more than half a tile's elements needs manual approval
     max_ops: int = 50  # a patch larger than this needs manual approval (a group of tiles has ~10-30 elements)
+    check_continuity: bool = True  # off for a region's first map (changedet.patches.bootstrap: no map to meet)
 
 
 @dataclass
@@ -144,7 +145,7 @@ def vet(store: MapStore, patch: Patch, cfg: VetConfig = VetConfig()) -> VetResul
     review = [op for op in kept if op.geom is not None and float(op.evidence.get("spread_m", 0.0)) > cfg.max_spread_m]
     review_reasons = [f"{_name(op)}: traversals disagree by {op.evidence['spread_m']:.2f} m > {cfg.max_spread_m} m"
                       for op in review]
-    review_reasons += _continuity(store, patch, kept, cfg) + _size(store, patch, kept, cfg)
+    review_reasons += (_continuity(store, patch, kept, cfg) if cfg.check_continuity else []) + _size(store, patch, kept, cfg)
     status = "needs_review" if review_reasons else "approved"
     return VetResult(status, reasons + review_reasons or ["all rules passed"], kept, dropped)
 
