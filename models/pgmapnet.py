@@ -7,7 +7,8 @@ Inputs (dict of tensors, batch B; same batch dict as PriorMaskMap plus):
   memory_raster (B, 3, 200, 100) earlier predictions, zeros when none (use_global_memory);
   optional prev_bev (B, C, h, w) (the "bev" output of the previous frame) and ego_motion (B, 3) =
   (dx m, dy m, dyaw rad), the current ego pose in the previous ego frame (use_temporal);
-  with use_anchors: anchor_pts (B, A, P, 2) normalised, anchor_cls (B, A) long, anchor_valid (B, A) bool
+  with use_anchors: anchor_pts (B, A, P, 2) normalised, anchor_cls (B, A) long, anchor_valid (B, A) bool,
+  anchor_src (B, A) long (optional: ANCHOR_MEMORY or ANCHOR_SD; anchors of an input the network ablates are dropped)
   (changedet.synth.sd_anchors: memory vectors first, then SD candidates); a batch without them, or
   with no valid slot, runs every query free.
 Outputs (dict):
@@ -51,6 +52,8 @@ from models.sd_fusion import SDFusion
 from models.ssm import Mamba2Block
 
 MASK_POOL_EPS = 1e-6  # masked average pooling denominator floor
+
+ANCHOR_MEMORY, ANCHOR_SD = 0, 1  # anchor_src values: made from the map memory / from the SD roads
 
 
 class PriorInstanceEmbedding(nn.Module):
@@ -221,6 +224,10 @@ class PGMapNet(nn.Module):
         cls, valid = batch["anchor_cls"].long(), batch["anchor_valid"].bool()  # (B, A), (B, A)
         if cls.shape != (b, a) or valid.shape != (b, a):
             raise ValueError(f"anchor_cls and anchor_valid must be {(b, a)}, got {tuple(cls.shape)}, {tuple(valid.shape)}")
+        src = batch.get("anchor_src")  # (B, A) long: ANCHOR_MEMORY / ANCHOR_SD; a network without that input
+        if src is not None:  # (-nomem, -nosd) does not read the anchors made from it either
+            src = src.long()
+            valid = valid & (((src == ANCHOR_MEMORY) & cfg.use_global_memory) | ((src == ANCHOR_SD) & cfg.use_sd))
         q, c = queries.shape[1:]
         n = min(a, cfg.num_anchors, q)
         pts, cls, valid = pts[:, :n], cls[:, :n].clamp(0, cfg.num_classes - 1), valid[:, :n]

@@ -199,6 +199,23 @@ def test_untrained_anchored_model_starts_at_its_anchors(frames):
     assert a["pred_logits"].sigmoid().max() < 0.1
 
 
+def test_an_ablated_input_gives_no_anchors(frames):
+    """-nomem reads no memory anchor and -nosd no SD anchor: as if the slots were empty."""
+    from models.pgmapnet import ANCHOR_MEMORY, ANCHOR_SD
+
+    batch, _ = _truth_batch(frames, 2)
+    empty = dict(batch, anchor_valid=torch.zeros_like(batch["anchor_valid"]))
+    for flag, src in (("use_global_memory", ANCHOR_MEMORY), ("use_sd", ANCHOR_SD)):
+        torch.manual_seed(0)
+        model = Z.build_network(replace(SMALL, **{flag: False})).eval()
+        tagged = dict(batch, anchor_src=torch.full_like(batch["anchor_cls"], src))
+        other = dict(batch, anchor_src=torch.full_like(batch["anchor_cls"], ANCHOR_SD + ANCHOR_MEMORY - src))
+        with torch.no_grad():
+            a, e, o = model(tagged), model(empty), model(other)
+        assert torch.allclose(a["pred_pts"], e["pred_pts"]) and torch.allclose(a["pred_logits"], e["pred_logits"])
+        assert not torch.allclose(o["pred_pts"], e["pred_pts"])  # the input it has still anchors its queries
+
+
 def test_training_reaches_the_anchor_parameters(frames):
     batch, _ = _truth_batch(frames, 2)
     torch.manual_seed(0)

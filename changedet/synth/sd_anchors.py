@@ -37,8 +37,9 @@ from changedet.synth.osm_world import OSMWorldConfig
 from mapstore.elements import BOUNDARY, DIVIDER, MapElement, SDRoad
 from mapstore.window import WindowIndex
 from models.bev import BEVGrid, nearest_first, resample_polyline
+from models.pgmapnet import ANCHOR_MEMORY, ANCHOR_SD
 
-ANCHOR_KEYS: tuple[str, ...] = ("anchor_pts", "anchor_cls", "anchor_valid")  # batch keys (PGMapNet use_anchors)
+ANCHOR_KEYS: tuple[str, ...] = ("anchor_pts", "anchor_cls", "anchor_valid", "anchor_src")  # batch keys (PGMapNet use_anchors)
 JOIN_TOL_M = 1e-6  # consecutive window pieces whose ends meet this closely are one line (cut boundary rings)
 
 
@@ -157,18 +158,21 @@ def anchor_arrays(memory: Sequence[tuple[int, np.ndarray]], sd: Sequence[tuple[i
     """Ego-frame vectors [(cls, (P_i, 2) metres)] of the memory and the SD layer -> one frame's anchors:
 
     anchor_pts (A, n_points, 2) float32 normalised (grid.normalize, clipped to [0, 1]), anchor_cls (A,)
-    int64, anchor_valid (A,) bool with A = slots: memory first, then SD, nearest first when they do not fit."""
+    int64, anchor_valid (A,) bool, anchor_src (A,) int64 (models.pgmapnet ANCHOR_MEMORY / ANCHOR_SD) with
+    A = slots: memory first, then SD, nearest first when they do not fit."""
     mem = nearest_first([(c, np.asarray(p, np.float64)) for c, p in memory if len(p) >= 2], slots, slots)
     rest = slots - len(mem)
     sd_kept = nearest_first([(c, np.asarray(p, np.float64)) for c, p in sd if len(p) >= 2], rest, rest) if rest else []
     pts = np.zeros((slots, n_points, 2), np.float32)
     cls = np.zeros(slots, np.int64)
     valid = np.zeros(slots, bool)
+    src = np.full(slots, ANCHOR_SD, np.int64)
+    src[:len(mem)] = ANCHOR_MEMORY
     for k, (c, p) in enumerate(list(mem) + list(sd_kept)):
         p = p if len(p) == n_points else resample_polyline(p, n_points)
         pts[k] = np.clip(grid.normalize(p), 0.0, 1.0)
         cls[k], valid[k] = c, True
-    return {"anchor_pts": pts, "anchor_cls": cls, "anchor_valid": valid}
+    return {"anchor_pts": pts, "anchor_cls": cls, "anchor_valid": valid, "anchor_src": src}
 
 
 __all__ = ["ANCHOR_KEYS", "AnchorConfig", "anchor_arrays", "road_width", "sd_anchor_elements", "window_vectors"]
