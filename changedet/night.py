@@ -11,7 +11,9 @@
                     the writer holds at most `window` logs' results whatever the size of the night
     regions_to_update  the regions with new (or, after a crash, undecided) evidence
     update_region   decisions (changedet.decide), candidate patches (changedet.patches.build), vetting
-                    (changedet.patches.vet), and with auto-apply the approved patches applied as map versions
+                    (changedet.patches.vet), and with auto-apply the approved patches applied as map versions;
+                    a region with no imported HD map gets patches on every well-observed tile instead of the
+                    changed ones (changedet.patches.bootstrap)
     export_tiles    the updated and the changed tiles of the current map as GeoJSON (RFC 7946)
     build_report    counts, changed tiles, patches, versions and timings as one JSON-able dict, and
                     `report_markdown` / `write_report` for the same report as files
@@ -365,7 +367,7 @@ def region_report(store, upd: RegionUpdate, exports: list[dict[str, Any]]) -> di
                  "created_at": str(v["created_at"])}
                 for v in store.versions(upd.region) if v["version"] > upd.version_before]
     return {"version_before": upd.version_before, "version_after": upd.version_after, "decided": upd.decided,
-            "tile_states": counts, "changed_tiles": [s for s in states if s["state"] == "changed"],
+            "bootstrap": store.is_bootstrap(upd.region), "tile_states": counts, "changed_tiles": [s for s in states if s["state"] == "changed"],
             "patched_tiles": [s["tile_id"] for s in states if s["state"] == "patched"],
             "patches": patches, "applied": upd.applied, "conflicts": upd.conflicts, "versions_created": versions,
             "exports": exports}
@@ -407,6 +409,9 @@ def report_markdown(report: dict[str, Any]) -> str:
         lines += [f"## Region {name}", "",
                   f"Map version {reg['version_before']} -> {reg['version_after']}; tile states: "
                   + (", ".join(f"{k} {v}" for k, v in sorted(reg["tile_states"].items())) or "none"), ""]
+        if reg.get("bootstrap"):
+            lines += ["No imported HD map: the region's map is drawn from the drives (bootstrap; every tile that "
+                      "three or more drives observed is patched).", ""]
         if reg["changed_tiles"]:
             lines += ["| changed tile | posterior | support | last seen |", "|---|---|---|---|"]
             lines += [f"| {t['tile_id']} | {t['posterior']} | {t['support']} | {t['last_seen']} |"

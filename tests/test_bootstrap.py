@@ -88,6 +88,12 @@ def test_first_night_writes_the_regions_first_map(booted):
     assert first.version_before == 1 and first.version_after > 1 and first.applied
     with MapStore.open(booted["after1"], read_only=True) as store:
         assert store.is_bootstrap(REGION)  # the map is the pipeline's own: still a bootstrap region
+        report = night.region_report(store, first, [])
+        assert report["bootstrap"] and report["versions_created"]
+        md = night.report_markdown({"run": {}, "logs": dict.fromkeys(
+            ("found", "already_known", "new", "ingested", "skipped", "quarantined", "failed", "frames", "real_frames"), 0),
+            "log_outcomes": [], "regions": {REGION: report}, "timings_s": {}})
+        assert "drawn from the drives" in md
         patches = [p for p in list_patches(store, REGION) if p.status == "applied"]
         assert patches and all(op.kind == "add" for p in patches for op in p.ops)
         assert all(op.evidence["support"] >= VetConfig().min_support for p in patches for op in p.ops)
