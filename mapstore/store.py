@@ -634,7 +634,7 @@ class MapStore:
         return out
 
     def is_bootstrap(self, region: str) -> bool:
-        """True for a region that has an SD road layer and no imported HD element (`import osm --sd-only`):
+        """True for a region that has an SD road layer and no imported HD element (`changedet import osm` alone):
         its HD map is the one the nightly flow builds from the drives (changedet.patches.bootstrap)."""
         if self._region_or_none(region) is None:
             return False

@@ -134,3 +134,19 @@ def test_bootstrap_vetting_keeps_the_op_rules_and_drops_the_edit_rules():
     assert not boot.check_continuity and boot.max_ops > 1000 and boot.max_spread_m == BootstrapConfig().max_spread_m
     with pytest.raises(ValueError, match="min_logs"):
         BootstrapConfig(min_logs=0)
+
+
+def test_an_osm_import_alone_is_a_region_to_map_and_an_hd_import_ends_it(tmp_path, capsys):
+    from tests.cli_run import run_cli
+    from tests.test_import_osm import OSM_XML
+
+    osm = tmp_path / "tiny.osm"
+    osm.write_text(OSM_XML)
+    db = tmp_path / "s.duckdb"
+    code, out, err = run_cli(["import", "osm", osm, "--db", db, "--region", "town"], capsys)
+    assert code == 0, err
+    with MapStore.open(db) as store:
+        assert store.is_bootstrap("town") and len(store.sd_roads("town")) == 3
+        w = procedural_world()  # an HD map imported into the region: change detection from now on
+        store.import_result(ImportResult(store.get_region("town"), w.elements, w.lanes, source="hd"))
+        assert not store.is_bootstrap("town")

@@ -2,7 +2,7 @@
 
 `run_bootstrap(night_runner, truth, region, cfg)`:
 
-1. the store gets the region's SD road layer only (what `changedet import osm --sd-only` gives: OSM ways
+1. the store gets the region's SD road layer only (what `changedet import osm` gives: OSM ways
    for an OSM world; for a map with only a lane graph, an SD map derived from it with a GPS-like offset,
    `changedet.synth.sdmap.derive_sd_roads`, as an OSM layer of that town would be), so
    `MapStore.is_bootstrap` holds;

@@ -76,14 +76,12 @@ def import_cmd(fmt: str = typer.Argument(..., metavar="FORMAT",
                region: str = typer.Option(..., "--region", help="Region to import into."),
                crs: Optional[str] = typer.Option(None, "--crs", help="GeoJSON into a NEW region: its frame, "
                                                  "utm or tmerc, with the origin at the data's centroid."),
-               sd_only: bool = typer.Option(False, "--sd-only", help="Keep only the SD road layer (osm): a region "
-                                            "with no HD map yet, which the nightly flow maps from the drives."),
                as_json: bool = typer.Option(False, "--json", help="Machine-readable output.")) -> None:
     """Import a map into a region as a new map version (identical content: no new version).
 
     If the region already exists with another frame than the importer's, the data is reprojected into it.
-    With --sd-only the region gets the OSM road layer and no HD element: `changedet run` then bootstraps
-    its HD map from the drives with PGMapNet (README, "A region with no HD map")."""
+    An OSM extract gives the road layer (SD roads) only: a region with nothing else has no HD map yet, and
+    `changedet run` maps it from the drives with PGMapNet (README, "A region with no HD map yet")."""
     import dataclasses
 
     from mapstore.crs import CRSError
@@ -93,8 +91,6 @@ def import_cmd(fmt: str = typer.Argument(..., metavar="FORMAT",
 
     if fmt not in IMPORT_FORMATS:
         fail(f"unknown import format {fmt!r}; expected one of {', '.join(IMPORT_FORMATS)}")
-    if sd_only and fmt != "osm":
-        fail(f"--sd-only keeps an OSM extract's road layer; {fmt} has none (use format osm)")
     if crs is not None and crs not in NEW_REGION_FRAMES:
         fail(f"--crs must be one of {', '.join(NEW_REGION_FRAMES)}, got {crs!r}")
     from rich.console import Console
@@ -105,10 +101,6 @@ def import_cmd(fmt: str = typer.Argument(..., metavar="FORMAT",
             before = store.current_version(region)
             with console.status(f"reading {fmt} {path} ..."):
                 result = _read_source(fmt, path, region, store, crs)
-            if sd_only:
-                if region in {r.name for r in store.regions()} and any(store.class_counts(region).values()):
-                    fail(f"region {region!r} already has HD elements; --sd-only starts a region with no HD map")
-                result = dataclasses.replace(result, elements=[], lanes=[], source=f"{result.source} (SD road layer only)")
             existing = {r.name: r for r in store.regions()}.get(region)
             reprojected = existing is not None and existing != dataclasses.replace(result.region, name=region)
             if reprojected:

@@ -1,7 +1,7 @@
 """A region's first HD map, made from the drives: the bootstrap of a region that has only an SD road layer.
 
 A bootstrap region (`MapStore.is_bootstrap`: an SD road layer and no imported HD element, as
-`changedet import osm --sd-only` makes it) has no prior to find changes against. Its map is the fleet's:
+`changedet import osm` alone makes it) has no prior to find changes against. Its map is the fleet's:
 
 * **which tiles**: `bootstrap_tiles` - every tile that at least `min_logs` drive logs observed (the
   evidence's tile traversals; a tile where they saw nothing gives no operation). The patch builder
