@@ -16,7 +16,7 @@ the test set and choose nothing):
    share of unchanged rows that vote at each setting. `--reuse` re-decides the kept stores.
 
     .venv/bin/python -m bench.bench_decision_calibration [--worlds osm:helsinki,osm:kotka]
-        [--checkpoint CKPT] [--random-drives 8] [--workdir D] [--json-out F] [--reuse]
+        [--checkpoint CKPT] [--random-drives 8] [--workdir D] [--json-out F] [--reuse] [--vec-match-tol M]
 """
 
 from __future__ import annotations
@@ -33,6 +33,7 @@ import numpy as np
 import sql as sql_files
 from changedet.bench.changes import REGION, ChangeBenchConfig, run_change_benchmark
 from changedet.decide import MODEL_DECISION, decide_tiles, tiles_in_state, traversal_votes
+from changedet.evidence.traversal import EvidenceConfig
 from changedet.night import NightConfig
 from mapstore.store import MapStore
 
@@ -46,12 +47,14 @@ TRAVERSALS = 3  # traversals per change (issue 6: >= 3)
 RUNS_FILE = "runs.json"  # the kept runs' truth / observed tiles, beside their stores
 
 
-def scenario_runs(worlds: list[str], checkpoint: str | None, random_drives: int, workdir: Path) -> list[dict]:
-    """The calibration runs: per world a no-change and a change run, stores kept under workdir."""
+def scenario_runs(worlds: list[str], checkpoint: str | None, random_drives: int, workdir: Path,
+                  evidence: EvidenceConfig = EvidenceConfig()) -> list[dict]:
+    """The calibration runs: per world a no-change and a change run, stores kept under workdir; `evidence`:
+    how the logs' evidence is made (e.g. the vector match tolerance of the vector votes)."""
     runs = []
     for world, n_changes in itertools.product(worlds, (0, N_CHANGES)):
         drives = random_drives if n_changes == 0 else ChangeBenchConfig().random_drives_per_night
-        cfg = ChangeBenchConfig(random_drives_per_night=drives, night=NightConfig(auto_apply=False),
+        cfg = ChangeBenchConfig(random_drives_per_night=drives, night=NightConfig(auto_apply=False, evidence=evidence),
                                 decision=MODEL_DECISION)
         d = workdir / f"{world.replace(':', '_')}-{n_changes}"
         t0 = time.perf_counter()
@@ -169,9 +172,14 @@ def main() -> None:
     ap.add_argument("--workdir", type=Path, default=Path("data/calibration"))
     ap.add_argument("--json-out", type=Path, default=None)
     ap.add_argument("--reuse", action="store_true", help="re-decide the stores an earlier run kept in --workdir")
+    ap.add_argument("--vec-match-tol", type=float, default=EvidenceConfig.vec_match_tol_m,
+                    help="metres: a line point with a same-class line of the other side this near is matched "
+                         "(the vector votes' tolerance, EvidenceConfig.vec_match_tol_m)")
     args = ap.parse_args()
+    evidence = EvidenceConfig(vec_match_tol_m=args.vec_match_tol)
     runs = (load_runs(args.workdir) if args.reuse else
-            scenario_runs([w for w in args.worlds.split(",") if w], args.checkpoint, args.random_drives, args.workdir))
+            scenario_runs([w for w in args.worlds.split(",") if w], args.checkpoint, args.random_drives, args.workdir,
+                          evidence))
     stage1 = sweep(runs, pace_grid())
     pace = recommend(stage1)
     print("\nstage 1 (erroneous share and mass, vector votes off):\n" + _table(stage1, pace), flush=True)
