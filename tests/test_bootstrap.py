@@ -150,3 +150,14 @@ def test_an_osm_import_alone_is_a_region_to_map_and_an_hd_import_ends_it(tmp_pat
         w = procedural_world()  # an HD map imported into the region: change detection from now on
         store.import_result(ImportResult(store.get_region("town"), w.elements, w.lanes, source="hd"))
         assert not store.is_bootstrap("town")
+
+
+def test_bench_bootstrap_names_a_missing_map(tmp_path, capsys):
+    from tests.cli_run import run_cli
+
+    code, _, err = run_cli(["bench", "bootstrap", "--map", tmp_path / "nope.json", "--nights", "1"], capsys)
+    assert code != 0 and "nope.json" in err and "no such map" in err
+    code, _, err = run_cli(["bench", "bootstrap", "--map", "procedural", "--nights", "0"], capsys)
+    assert code != 0 and "nights" in err
+    code, _, err = run_cli(["demo", "--bootstrap", "--frames", "oracle"], capsys)
+    assert code != 0 and "--frames model" in err
