@@ -48,6 +48,17 @@ def test_the_shipped_priormaskmap_is_the_nightly_recipes():
     assert "osm:helsinki" not in record["data"]["train_worlds"]  # the demo's world is held out
 
 
+def test_the_shipped_pgmapnet_is_anchored_and_trained_on_the_nightly_towns():
+    """Issue 18: queries anchored at the memory's and the SD roads' candidate vectors; the free-query network
+    is the ablation `pgmapnet-noanchor`."""
+    ckpt = WEIGHTS_DIR / "pgmapnet_tiny.pt"
+    model, _, _ = load_network(ckpt, expect="pgmapnet")
+    record = json.loads(ckpt.with_suffix(".json").read_text())
+    assert model.cfg.use_anchors and record["model_config"]["use_anchors"]
+    assert record["pg_inputs"]["mem_p_empty"] > 0.2 and record["pg_inputs"]["mem_p_spurious"] > 0  # the nightly memory
+    assert "osm:helsinki" not in record["data"]["train_worlds"]  # (its first 1,000 steps: the paper recipe's towns)
+
+
 def test_the_weights_folder_is_within_budget():
     assert sum(p.stat().st_size for p in WEIGHTS_DIR.iterdir() if p.is_file()) <= WEIGHTS_BUDGET_BYTES
 
