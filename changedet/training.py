@@ -85,8 +85,9 @@ RECIPES: dict[str, Recipe] = {
                                                train_world_weights=NIGHTLY_WORLD_WEIGHTS,
                                                nightly=NightlyPriorMix(world_side=1.0)), 1, 1, 4.0,
                       # PGMapNet: the first night (no memory) in 40 % of the samples, and a memory with the
-                      # errors of the store's fused predictions (part-seen lines, lines drawn a lane off)
-                      PGInputConfig(mem_p_empty=0.4, mem_p_cut=0.3, mem_p_spurious=0.1)),
+                      # errors of the store's fused predictions (part-seen lines, lines drawn a lane off); 30 %
+                      # of the SD layers unshifted (a well-aligned OSM layer: SD anchors worth keeping)
+                      PGInputConfig(mem_p_empty=0.4, mem_p_cut=0.3, mem_p_spurious=0.1, sd_p_exact=0.3)),
 }
 
 

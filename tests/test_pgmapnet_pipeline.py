@@ -71,6 +71,8 @@ def test_sd_jitter_and_memory_are_seeded(frames, world):
     differs = [not np.array_equal(train.sample(1, epoch=e)["sd_raster"], ev.sample(1)["sd_raster"]) for e in range(4)]
     assert any(differs)  # training shifts the SD raster, evaluation does not
     assert np.array_equal(ev.sample(2)["sd_raster"], ev.sample(2)["sd_raster"])
+    exact = with_pg_inputs(FrameSet(frames, "train", 3), [world], training=True, pg=PGInputConfig(sd_p_exact=1.0))
+    assert all(np.array_equal(exact.sample(1, epoch=e)["sd_raster"], ev.sample(1)["sd_raster"]) for e in range(4))
     none = with_pg_inputs(FrameSet(frames, "mixed", 3), [world], training=False, pg=PGInputConfig(eval_memory="none"))
     assert none.sample(0)["memory_raster"].sum() == 0
     with pytest.raises(ValueError, match="no such world"):

@@ -8,7 +8,8 @@ PGMapNet reads two rasters beside the sensor frame (models/pgmapnet.py), and the
   lane graph (the real AV2 / Lanelet2 validation maps, the procedural junctions) an SD map derived
   from it (``changedet.synth.sdmap``: road centrelines, coarsened, offset by a seeded GPS-like
   error). In training every sample's raster is shifted by a random offset of up to
-  ``sd_jitter_m`` (``models.sd_fusion.jitter_sd_raster``) so the fusion learns the misalignment.
+  ``sd_jitter_m`` (``models.sd_fusion.jitter_sd_raster``) so the fusion learns the misalignment, except
+  a share ``sd_p_exact`` left in place (a well-aligned OSM layer, where the SD anchors are right).
 * ``memory_raster (3, H, W)``: what the fleet predicted here before. In the running system these
   are the tile store's observations; for training and benchmarking it is *simulated* from the
   frame's ground truth, degraded the way earlier predictions are: with probability
@@ -71,7 +72,7 @@ from models.bev import DEFAULT_GRID, BEVGrid, rasterize
 from models.sd_fusion import jitter_sd_raster
 
 MEMORY_MODES = ("simulated", "none")
-_SD_STREAM, _MEM_STREAM = 1001, 1002  # rng stream tags (the prior's stream uses tags 0..99)
+_SD_STREAM, _MEM_STREAM, _SD_EXACT_STREAM = 1001, 1002, 1003  # rng stream tags (the prior's stream: 0..99)
 
 
 @dataclass(frozen=True)
@@ -80,6 +81,7 @@ class PGInputConfig:
 
     sd_line_px: int = 2  # ours: SD centrelines drawn 2 cells wide (0.6 m at 0.3 m cells)
     sd_jitter_m: float = 3.0  # ours: training SD offsets up to 3 m (= SDMapConfig.gps_max_m, GPS bias)
+    sd_p_exact: float = 0.0  # ours: share of training samples whose SD layer is not shifted (a well-aligned OSM layer)
     sd_seed: int = 0  # seed of the derived SD maps' GPS error (fixed per map, like a real OSM map)
     mem_p_empty: float = 0.2  # ours: share of samples with no memory yet (first traversal)
     mem_p_drop: float = 0.3  # ours: each true vector missing from the memory with this probability
@@ -96,7 +98,7 @@ class PGInputConfig:
     def __post_init__(self) -> None:
         if self.eval_memory not in MEMORY_MODES:
             raise ValueError(f"PGInputConfig.eval_memory must be one of {MEMORY_MODES}, got {self.eval_memory!r}")
-        for name in ("mem_p_empty", "mem_p_drop", "mem_p_cut", "mem_p_spurious", "mem_cut_keep"):
+        for name in ("mem_p_empty", "mem_p_drop", "mem_p_cut", "mem_p_spurious", "mem_cut_keep", "sd_p_exact"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise ValueError(f"PGInputConfig.{name} must be in [0, 1], got {getattr(self, name)}")
 
@@ -226,7 +228,9 @@ class PGFrameSet(FrameSet):
         f = self.frames
         sd = self.sd.raster(str(f.world[i]), f.poses[i], self.pg.sd_line_px)  # (1, H, W)
         shift = (0, 0)
-        if self.training and self.pg.sd_jitter_m > 0:
+        exact = self.pg.sd_p_exact > 0 and np.random.default_rng(
+            [self.seed, epoch, i, _SD_EXACT_STREAM]).uniform() < self.pg.sd_p_exact
+        if self.training and self.pg.sd_jitter_m > 0 and not exact:
             seed = int(np.random.default_rng([self.seed, epoch, i, _SD_STREAM]).integers(2**62))
             g = torch.Generator().manual_seed(seed)
             px = int(round(self.pg.sd_jitter_m / self.grid.res))
