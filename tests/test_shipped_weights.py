@@ -56,6 +56,7 @@ def test_the_shipped_pgmapnet_is_anchored_and_trained_on_the_nightly_towns():
     record = json.loads(ckpt.with_suffix(".json").read_text())
     assert model.cfg.use_anchors and record["model_config"]["use_anchors"]
     assert record["pg_inputs"]["mem_p_empty"] > 0.2 and record["pg_inputs"]["mem_p_spurious"] > 0  # the nightly memory
+    assert record["pg_inputs"]["sd_p_exact"] > 0  # some SD layers unshifted
     assert "osm:helsinki" not in record["data"]["train_worlds"]  # (its first 1,000 steps: the paper recipe's towns)
 
 
