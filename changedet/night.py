@@ -131,6 +131,7 @@ class RegionUpdate:
     vetted: dict[str, str] = field(default_factory=dict)  # patch id -> outcome
     applied: dict[str, int] = field(default_factory=dict)  # patch id -> map version
     conflicts: dict[str, str] = field(default_factory=dict)  # patch id -> reason
+    bootstrap: bool = False  # the region has no imported HD map: its map is drawn from the drives
 
 
 # ---------------------------------------------------------------- discovery
@@ -315,8 +316,8 @@ def update_region(store, region: str, config: NightConfig = NightConfig(), new_l
 
     Decisions, patches and vetting commit in ONE transaction, so a crash leaves all or none of them
     and `regions_to_update` sees the region undecided on the next night."""
-    upd = RegionUpdate(region, store.current_version(region), store.current_version(region), new_logs)
     boot = store.is_bootstrap(region)  # no HD map but the fleet's: every well-observed tile is patched
+    upd = RegionUpdate(region, store.current_version(region), store.current_version(region), new_logs, bootstrap=boot)
     vet_cfg = bootstrap_vet(config.vet, config.bootstrap) if boot else config.vet
     with store.transaction():
         if new_logs:
@@ -367,7 +368,7 @@ def region_report(store, upd: RegionUpdate, exports: list[dict[str, Any]]) -> di
                  "created_at": str(v["created_at"])}
                 for v in store.versions(upd.region) if v["version"] > upd.version_before]
     return {"version_before": upd.version_before, "version_after": upd.version_after, "decided": upd.decided,
-            "bootstrap": store.is_bootstrap(upd.region), "tile_states": counts, "changed_tiles": [s for s in states if s["state"] == "changed"],
+            "bootstrap": upd.bootstrap, "tile_states": counts, "changed_tiles": [s for s in states if s["state"] == "changed"],
             "patched_tiles": [s["tile_id"] for s in states if s["state"] == "patched"],
             "patches": patches, "applied": upd.applied, "conflicts": upd.conflicts, "versions_created": versions,
             "exports": exports}

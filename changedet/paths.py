@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import shutil
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -12,6 +13,16 @@ def shared_data_dir() -> Path:
     """The real maps and logs: $CHANGEDET_DATA, else ../shared/data beside the project."""
     env = os.environ.get("CHANGEDET_DATA")
     return Path(env) if env else ROOT.parent / "shared" / "data"
+
+
+def remove_outputs(out: Path, names: list[str]) -> None:
+    """Delete the files and folders `names` under `out` that an earlier run left (missing ones are fine)."""
+    for n in names:
+        p = Path(out) / n
+        if p.is_dir():
+            shutil.rmtree(p)
+        elif p.exists():
+            p.unlink()
 
 
 def project_data_dir() -> Path:

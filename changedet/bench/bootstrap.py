@@ -23,9 +23,7 @@ training recipe); `changedet bench bootstrap --map ...` on any map `changedet be
 
 from __future__ import annotations
 
-import shutil
 import time
-import zlib
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -35,9 +33,10 @@ from rich.console import Console
 from rich.table import Table
 
 from changedet.bench import metrics
+from changedet.paths import remove_outputs
 from changedet.synth.drives import DriveConfig
 from changedet.synth.simulate import SimulateConfig, make_scenario, write_night, write_truth
-from changedet.synth.sdmap import SDMapConfig, derive_sd_roads
+from changedet.synth.sdmap import map_sd_roads
 from mapstore.elements import CLASS_NAMES
 from mapstore.importers import ImportResult
 from mapstore.store import MapStore
@@ -66,8 +65,7 @@ def sd_layer(truth: ImportResult, seed: int = 0) -> list:
     """The truth's SD roads (an OSM world's ways), else derived from its lane graph with a GPS-like offset."""
     if truth.sd_roads:
         return list(truth.sd_roads)
-    return derive_sd_roads(truth.lanes, [seed, zlib.crc32(truth.region.name.encode())], SDMapConfig(),
-                           name=truth.region.name)
+    return map_sd_roads(truth.region.name, truth.lanes, seed)
 
 
 def score_poses(scenario, every: int) -> list[tuple[float, float, float]]:
@@ -98,12 +96,7 @@ def run_bootstrap(night_runner: NightRunner, truth: ImportResult, out: str | Pat
     con = console or Console()
     t_all = time.perf_counter()
     out = Path(out)
-    for name in ("bootstrap.duckdb", "bootstrap.duckdb.wal", "logs", "logs.gt", "runs"):
-        p = out / name
-        if p.is_dir():
-            shutil.rmtree(p)
-        elif p.exists():
-            p.unlink()
+    remove_outputs(out, ["bootstrap.duckdb", "bootstrap.duckdb.wal", "logs", "logs.gt", "runs"])
     out.mkdir(parents=True, exist_ok=True)
     db, logs = out / "bootstrap.duckdb", out / "logs"
     region = truth.region.name

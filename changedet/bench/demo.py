@@ -21,7 +21,6 @@ in as `night_runner`, a callable `(db, logs, frames, model, auto_apply, out) -> 
 
 from __future__ import annotations
 
-import shutil
 import sys
 import time
 from collections.abc import Callable
@@ -37,7 +36,7 @@ from rich.table import Table
 from changedet.bench import metrics
 from changedet.bench.bootstrap import BootstrapRunConfig, run_bootstrap
 from changedet.frames.sources import default_source_kind
-from changedet.paths import project_data_dir
+from changedet.paths import project_data_dir, remove_outputs
 from changedet.synth.drives import DriveConfig
 from changedet.synth.simulate import SimulateConfig, make_scenario, truth_dir, write_night, write_truth
 from mapstore.elements import CLASS_NAMES, MapElement
@@ -148,15 +147,6 @@ def modified_tiles(ops, tol: float, spacing: float) -> set[int]:
 # ---------------------------------------------------------------- the demo
 
 
-def _clean(out: Path, names: list[str]) -> None:
-    for n in names:
-        p = out / n
-        if p.is_dir():
-            shutil.rmtree(p)
-        elif p.exists():
-            p.unlink()
-
-
 def _counter(status, what: str, total: int) -> Callable[[str], None]:
     """A progress callback that shows `what k/total drives` on a rich status line."""
     done = [0]
@@ -195,7 +185,7 @@ def run_demo(night_runner: NightRunner, out: str | Path | None = None, frames: s
     out = Path(out) if out is not None else project_data_dir() / "demo"
     out.mkdir(parents=True, exist_ok=True)
     db, logs = out / "demo.duckdb", out / "logs"
-    _clean(out, ["demo.duckdb", "demo.duckdb.wal", "logs", "logs.gt", "runs", "review", "geojson"])
+    remove_outputs(out, ["demo.duckdb", "demo.duckdb.wal", "logs", "logs.gt", "runs", "review", "geojson"])
     kind = frames or ("model" if model is not None else default_source_kind())
     res = DemoResult(out=out, db=db, logs=logs, frames=kind)
     if frames is None and kind == "oracle":

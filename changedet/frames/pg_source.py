@@ -38,7 +38,6 @@ from __future__ import annotations
 
 import math
 import threading
-import zlib
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -58,7 +57,7 @@ from changedet.frames.network import (
 from changedet.paths import ROOT
 from changedet.synth.pg_inputs import PGInputConfig
 from changedet.synth.sd_anchors import AnchorConfig, anchor_arrays, sd_anchor_elements, window_vectors
-from changedet.synth.sdmap import NO_OFFSET, SDMapConfig, derive_sd_roads
+from changedet.synth.sdmap import NO_OFFSET, SDMapConfig, map_sd_roads
 from mapstore.elements import DIVIDER, Lane, MapElement, SDRoad
 from mapstore.window import WindowIndex
 from models.bev import DEFAULT_GRID, BEVGrid, rasterize
@@ -137,9 +136,8 @@ class RegionContext:
                 if self.sd_roads or not self.lanes:
                     self._roads = list(self.sd_roads)
                 else:
-                    seed = [self.config.sd_seed, zlib.crc32(self.region.encode("utf-8"))]
                     try:
-                        self._roads = derive_sd_roads(self.lanes, seed, self.config.sd_derive, name=self.region)
+                        self._roads = map_sd_roads(self.region, self.lanes, self.config.sd_seed, self.config.sd_derive)
                     except ValueError:  # a lane graph of turn connectors / slivers only: no road to draw
                         self._roads = []
             return self._roads

@@ -41,7 +41,6 @@ never stored in the cache, so the cached shards of the running PriorMaskMap trai
 from __future__ import annotations
 
 import math
-import zlib
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -64,7 +63,7 @@ from changedet.synth.sd_anchors import (
     sd_anchor_elements,
     window_vectors,
 )
-from changedet.synth.sdmap import SDMapConfig, derive_sd_roads
+from changedet.synth.sdmap import SDMapConfig, map_sd_roads
 from changedet.synth.world import World
 from mapstore.elements import DIVIDER, MapElement
 from mapstore.window import WindowIndex
@@ -122,8 +121,7 @@ class SDLayer:
         roads = {}
         for w in worlds:  # the GPS error is seeded by the map's name: the same SD map in every set
             own = getattr(w, "sd_roads", None)
-            roads[w.name] = list(own) if own else derive_sd_roads(w.lanes, [seed, zlib.crc32(w.name.encode())],
-                                                                  sd_cfg, name=w.name)
+            roads[w.name] = list(own) if own else map_sd_roads(w.name, w.lanes, seed, sd_cfg)
         return cls(roads, grid)
 
     def raster(self, world: str, pose: Sequence[float], line_px: int) -> np.ndarray:

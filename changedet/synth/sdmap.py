@@ -28,6 +28,7 @@ mapper would draw OSM from above:
 from __future__ import annotations
 
 import math
+import zlib
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -240,4 +241,10 @@ def derive_sd_roads(lanes: Sequence[Lane], seed: int | Sequence[int], cfg: SDMap
     return roads
 
 
-__all__ = ["NO_OFFSET", "SDMapConfig", "derive_sd_roads", "road_lanes"]
+def map_sd_roads(name: str, lanes: Sequence[Lane], seed: int, cfg: SDMapConfig = SDMapConfig()) -> list[SDRoad]:
+    """`derive_sd_roads` of a named map with its GPS error seeded by (seed, the map's name), so the same map
+    gets the same SD layer wherever it is derived (training sets, the night's region context, benchmarks)."""
+    return derive_sd_roads(lanes, [seed, zlib.crc32(name.encode("utf-8"))], cfg, name=name)
+
+
+__all__ = ["NO_OFFSET", "SDMapConfig", "derive_sd_roads", "map_sd_roads", "road_lanes"]
