@@ -13,6 +13,10 @@ from shapely.geometry import LineString
 from changedet.patches.build import PatchConfig, build_patches, diff_group, tile_groups
 from changedet.patches.fuse import FuseConfig, ObservedVector, fuse
 from mapstore import tiles
+from mapstore.crs import av2_city_region
+from mapstore.elements import MapElement
+from mapstore.importers import ImportResult
+from mapstore.store import MapStore
 
 
 @pytest.fixture()
@@ -150,3 +154,27 @@ def test_newer_patch_supersedes_a_pending_one_of_the_same_tiles(store):
     status, reasons = store.con.execute("SELECT status, reasons FROM patches WHERE patch_id = ?",
                                         [old.patch_id]).fetchone()
     assert status == "rejected" and new.patch_id in reasons
+
+
+def test_restriped_stretch_of_a_long_way_is_replaced(tmp_path):
+    """An OSM way is hundreds of metres long; a re-striping moves 40 m of it. The move is measured inside the
+    changed tiles, so the long way gets its replace (measured over the whole way, 1 m over 40 m of 600 m would
+    be no move at all)."""
+    long_d1 = LineString([(-300, 17), (300, 17)])
+    x = np.linspace(-300, 300, 1201)
+    ramp = np.clip(np.minimum((x - 5) / 10, (45 - x) / 10), 0, 1)
+    moved = LineString(np.column_stack([x, 17 + ramp]))  # 1 m to the left between x = 15 and 35
+    store = MapStore.open(tmp_path / "long.db")
+    els = [MapElement("b1", 2, LineString([(-300, 10), (300, 10)]), {}),
+           MapElement("b2", 2, LineString([(-300, 24), (300, 24)]), {}), MapElement("d1", 0, long_d1, {})]
+    store.import_result(ImportResult(region=av2_city_region("PIT", S.REGION), elements=els, source="scenario"))
+    try:
+        for i in range(3):
+            S.add_traversal(store, f"log{i}", [(2, els[0].geom), (2, els[1].geom), (0, moved)], seed=40 + i)
+        S.write_cells(store, long_d1.intersection(shapely.box(0, 0, 50, 50)), 3, rel=0.4, err=0.5)
+        S.set_tile(store, support=3)
+        (p,) = build_patches(store, S.REGION)
+        assert [(op.kind, op.element_id) for op in p.ops] == [("replace", "d1")]
+        assert p.ops[0].evidence["displacement_m"] > 0.8  # the stretch moved 1 m
+    finally:
+        store.close()

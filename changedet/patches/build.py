@@ -13,8 +13,10 @@
   4. derives operations:
        * replace - a matched prior element whose geometry, with the fused pieces spliced in
          (`_splice`), moves by more than `replace_tol_m` (90th percentile of the symmetric point
-         distances); the prior outside the group is kept, so the new geometry meets the unchanged
-         prior at the group's edge; old and new geometry are both kept in the op;
+         distances inside the group, `group_displacement`: a re-striped stretch of a 400 m OSM way is
+         not averaged away over the rest of the way); the prior outside the group is kept, so the new
+         geometry meets the unchanged prior at the group's edge; old and new geometry are both kept in
+         the op;
        * add - a fused element with no prior match; line end points are snapped to the nearest
          prior end point of the same class within `snap_tol_m` (stitching at the group's edge);
        * retire - a prior element with no match whose cells in the group were observed by
@@ -241,12 +243,30 @@ def _points(g: BaseGeometry, spacing: float) -> np.ndarray:
 
 
 def displacement(a: BaseGeometry, b: BaseGeometry, spacing: float, q: float = 0.9) -> float:
-    """Quantile `q` of the symmetric point-to-geometry distances between two geometries (metres)."""
+    """Quantile `q` of the symmetric point-to-geometry distances between two geometries (metres); lines may be
+    multi-part (a line clipped to a group)."""
     la = a.exterior if isinstance(a, Polygon) else a
     lb = b.exterior if isinstance(b, Polygon) else b
-    d = np.concatenate([shapely.distance(shapely.points(_points(a, spacing)), lb),
-                        shapely.distance(shapely.points(_points(b, spacing)), la)])
+    pa = np.concatenate([_points(g, spacing) for g in _line_parts(a)])
+    pb = np.concatenate([_points(g, spacing) for g in _line_parts(b)])
+    d = np.concatenate([shapely.distance(shapely.points(pa), lb), shapely.distance(shapely.points(pb), la)])
     return float(np.quantile(d, q))
+
+
+def _line_parts(g: BaseGeometry) -> list[BaseGeometry]:
+    """A geometry's parts with length (a line clipped to an area may carry points where it touches the edge)."""
+    parts = [p for p in shapely.get_parts(g) if p.length > 0]
+    return parts if parts else [g]
+
+
+def group_displacement(new: BaseGeometry, old: BaseGeometry, area: BaseGeometry, spacing: float) -> float:
+    """How far a replace moves an element: `displacement` of the two geometries clipped to the group's area
+    (a line; a crossing, which is small, whole). Outside the area the spliced line is the prior itself, so
+    measured over the whole element a local move on a long line would count as no move."""
+    if isinstance(old, Polygon) or isinstance(new, Polygon):
+        return displacement(new, old, spacing)
+    a, b = new.intersection(area), old.intersection(area)
+    return displacement(a if a.length > 0 else new, b if b.length > 0 else old, spacing)
 
 
 def _splice(prior: LineString, pieces: list[LineString]) -> LineString:
@@ -423,7 +443,7 @@ def diff_group(store: MapStore, region: str, tile_ids: list[int], cfg: PatchConf
             new = max(fs, key=lambda f: f.support).geom
         else:
             new = _splice(p.geom, [f.geom for f in fs])
-        moved = displacement(new, p.geom, cfg.point_spacing_m)
+        moved = group_displacement(new, p.geom, area, cfg.point_spacing_m)
         if moved > cfg.replace_tol_m:
             ev = _fused_evidence(fs) | {"displacement_m": moved, "kind": "moved"}
             ev["confidence"] = _op_confidence(ev["support"], ev["score"], cfg)
