@@ -178,3 +178,24 @@ def test_restriped_stretch_of_a_long_way_is_replaced(tmp_path):
         assert p.ops[0].evidence["displacement_m"] > 0.8  # the stretch moved 1 m
     finally:
         store.close()
+
+
+@pytest.mark.parametrize("err, retired", [(0.9, True), (0.2, False)])
+def test_crossing_the_drives_still_draw_is_retired_when_its_cells_saw_no_paint(store, err, retired):
+    """The network's anchored query copies a deleted crossing from the prior, so every drive still draws it; its
+    own cells read erroneous. The cells decide: a retire (flagged for the reviewer), but none where they read
+    reliable."""
+    for i in range(3):
+        S.add_traversal(store, f"log{i}", S.road_world(with_crosswalk=True), seed=50 + i)
+    for g in (S.B1, S.B2, S.D1):
+        S.write_cells(store, g.intersection(shapely.box(0, 0, 50, 50)), 3, rel=0.9, err=0.05)
+    S.write_cells(store, S.C1, 3, rel=0.95 - err, err=err)
+    S.set_tile(store, support=3)
+    ops, _ = diff_group(store, S.REGION, [S.TILE])
+    if retired:
+        assert [(op.kind, op.element_id) for op in ops] == [("retire", "c1")]
+        assert ops[0].evidence["found_by"] == "cells" and ops[0].evidence["drawn_by_drives"] is True
+    else:
+        assert ops == []
+    ops_off, _ = diff_group(store, S.REGION, [S.TILE], PatchConfig(retire_copied_crossings=False))
+    assert ops_off == []  # the rule off: a crossing the drives drew is kept

@@ -19,7 +19,8 @@
          the op;
        * add - a fused element with no prior match; line end points are snapped to the nearest
          prior end point of the same class within `snap_tol_m` (stitching at the group's edge);
-       * retire - a prior element with no match whose cells in the group were observed by
+       * retire - a prior element with no match (or a crossing matched only by a copy of itself:
+         `retire_copied_crossings`) whose cells in the group were observed by
          >= `retire_min_traversals` traversals (on >= `retire_min_observed_share` of its cells)
          with an erroneous share >= `retire_min_err_share` of the occupied mass, or that
          >= `retire_min_traversals` drives looked at (>= `retire_vec_seen_share` of it in cells they saw
@@ -74,6 +75,10 @@ class PatchConfig:
     retire_vec_missing_share: float = 0.8  # ... and "did not see it" when >= 80 % of that had no vector of its near
     retire_vec_max_seen_by: float = 0.25  # at most a quarter of the drives that looked may have seen it
     retire_by_vectors: bool = True  # off for sources whose vectors do not decide (`for_source`: PGMapNet's)
+    # a crossing the drives' vectors still draw on the prior (an anchored query copying it) is retired when its
+    # own cells say it is gone (`retire_min_*` above): PriorMaskMap's vectors keep a deleted crossing (drawn by
+    # 8 of 9 and 10 of 10 drives on AV2 7fab2350) where PACE finds 70 % of its cells erroneous
+    retire_copied_crossings: bool = True
     exclusive_margin_m: float = 0.75  # an element's cells this near another prior element are not its own
     #                                   evidence: a 0.5 m cell's centre is <= 0.35 m from a line in it, plus
     #                                   one 0.3 m BEV pixel of line width
@@ -203,6 +208,11 @@ def element_unseen(store: MapStore, region: str, element_id: str, tile_ids: list
     looked = [(s, m) for _, s, m in rows if s >= cfg.retire_vec_seen_share * length_m and s > 0]
     unseen = sum(1 for s, m in looked if m >= cfg.retire_vec_missing_share * s)
     return {"looked": len(looked), "unseen": unseen, "unseen_share": unseen / len(looked) if looked else 0.0}
+
+
+def _cells_say_gone(ev: dict[str, Any], cfg: PatchConfig) -> bool:
+    """An element's own cells (`element_evidence`) were seen well and are mostly erroneous."""
+    return ev["observed_share"] >= cfg.retire_min_observed_share and ev["err_share"] >= cfg.retire_min_err_share
 
 
 def _retire_by_vectors(vec: dict[str, Any], cfg: PatchConfig) -> bool:
@@ -436,6 +446,7 @@ def diff_group(store: MapStore, region: str, tile_ids: list[int], cfg: PatchConf
         by_prior.setdefault(j, []).append(i)
     hashes = {p.id: store.element_hash(p) for p in prior}
     # replace: matched, moved
+    copied: set[int] = set()  # crossings the drives drew where the prior has them, but whose cells saw no paint
     for j, fis in sorted(by_prior.items()):
         p = prior[j]
         fs = [fused[i] for i in fis]
@@ -444,13 +455,18 @@ def diff_group(store: MapStore, region: str, tile_ids: list[int], cfg: PatchConf
         else:
             new = _splice(p.geom, [f.geom for f in fs])
         moved = group_displacement(new, p.geom, area, cfg.point_spacing_m)
+        if p.cls == PED_CROSSING and moved <= cfg.replace_tol_m and cfg.retire_copied_crossings:
+            others = shapely.union_all([q.geom for q in prior if q is not p])
+            if _cells_say_gone(element_evidence(store, region, p.geom.intersection(area), cfg, others), cfg):
+                copied.add(j)
+                continue
         if moved > cfg.replace_tol_m:
             ev = _fused_evidence(fs) | {"displacement_m": moved, "kind": "moved"}
             ev["confidence"] = _op_confidence(ev["support"], ev["score"], cfg)
             ops.append(Op("replace", p.id, p.cls, geom=new, attrs=None, old_geom=p.geom, base_hash=hashes[p.id],
                           evidence=ev))
-    # retire (or trim): unmatched prior with erroneous evidence on its cells
-    matched = set(by_prior)
+    # retire (or trim): unmatched prior with erroneous evidence on its cells, and the copied crossings above
+    matched = set(by_prior) - copied
     retired: set[str] = set()
     for j, p in enumerate(prior):
         if j in matched:
@@ -459,13 +475,15 @@ def diff_group(store: MapStore, region: str, tile_ids: list[int], cfg: PatchConf
         others = shapely.union_all([q.geom for q in prior if q is not p])
         ev = element_evidence(store, region, inside, cfg, others)
         outline = (lambda g: g.boundary.length if isinstance(g, Polygon) else g.length)
-        by_cells = ev["observed_share"] >= cfg.retire_min_observed_share and ev["err_share"] >= cfg.retire_min_err_share
+        by_cells = _cells_say_gone(ev, cfg)
         vec = element_unseen(store, region, p.id, tile_ids, outline(inside), cfg) if cfg.retire_by_vectors else None
         if not (by_cells or (vec is not None and _retire_by_vectors(vec, cfg))):
             continue
         share = outline(inside) / max(outline(p.geom), 1e-9) if not inside.is_empty else 0.0
         conf = ev["err_share"] * ev["observed_share"] if by_cells else vec["unseen_share"]
         ev |= {"inside_share": float(share), "confidence": float(conf), "found_by": "cells" if by_cells else "vectors"}
+        if j in copied:
+            ev["drawn_by_drives"] = True  # the drives' vectors still drew it: a reviewer should know
         if vec is not None:
             ev["vectors"] = vec
         rest = None
