@@ -119,15 +119,14 @@ NETWORK_SOURCES = ("model", "pgmapnet")  # frame sources whose PACE comes from t
 #   .venv/bin/python -m bench.bench_decision_calibration --worlds osm:kotka,osm:<shared data>/osm/krems.osm.gz
 # (two training towns; per world a no-change run with 3 nights x 8 random drives and an 8-change run, seed 0,
 # auto-apply off so no patch resets evidence; the kept stores re-decided over a grid of floors). This checkpoint
-# is quiet on unchanged tiles: 0.1 % of their (tile, traversal) rows vote at the lowest floors, none turn
-# `changed`, and 16 of the 26 changed tiles are found (0.04 - 0.08 with mass 4; 0.10 finds 15). The rule
-# (no false tile, then the most true tiles, then the fewest noise votes, then the lowest floors) gives the
-# oracle's own floors. The paper-recipe checkpoint needed 0.10 / 20 and found 1 of 25 (docs/results.md
-# "Nightly recipe (issue 15)").
+# is quiet on unchanged tiles: at 0.06 / 4 none of their (tile, traversal) rows vote (0.1 % at 0.04), none turn
+# `changed`, and 16 of the 26 changed tiles are found (0.04 - 0.08 with mass 4; mass 8 - 15 finds 15). The rule
+# (no false tile, then the most true tiles, then the fewest noise votes, then the lowest floors) gives 0.06 / 4.
+# The paper-recipe checkpoint needed 0.10 / 20 and found 1 of 25 (docs/results.md "Nightly recipe (issue 15)").
 # Vector votes (`vec_min_m`) were swept too (stage 2 of the same command): they add no true tile at any floor
-# and add noise votes (0.2 - 4.4 % of unchanged rows); they stay off.
+# and add noise votes (up to 4.3 % of unchanged rows); they stay off.
 MODEL_DECISION = DecisionConfig(
-    vote_share=0.04,  # erroneous share; 0.04-0.08 give the same decisions at this mass floor
+    vote_share=0.06,  # erroneous share; 0.04-0.08 find the same tiles at this mass floor, 0.06 with no noise vote
     min_err_mass=4.0,  # erroneous mass (cell-equivalents, 1 m^2); 8-15 lose 1-2 changed tiles
     err_cell_level=0.5,  # the cell level of the no-vote cap: unchanged from the oracle's
     # hit / false-alarm rates stay the oracle's: with these floors the measured false-alarm rate per vote is
