@@ -8,6 +8,7 @@ import numpy as np
 import patch_scenarios as S
 import pytest
 import shapely
+import shapely.affinity
 from shapely.geometry import LineString
 
 from changedet.patches.build import PatchConfig, build_patches, diff_group, tile_groups
@@ -180,13 +181,14 @@ def test_restriped_stretch_of_a_long_way_is_replaced(tmp_path):
         store.close()
 
 
-@pytest.mark.parametrize("err, retired", [(0.9, True), (0.2, False)])
-def test_crossing_the_drives_still_draw_is_retired_when_its_cells_saw_no_paint(store, err, retired):
-    """The network's anchored query copies a deleted crossing from the prior, so every drive still draws it; its
-    own cells read erroneous. The cells decide: a retire (flagged for the reviewer), but none where they read
-    reliable."""
+@pytest.mark.parametrize("err, shift, retired", [(0.9, 0.0, True), (0.9, 0.7, True), (0.2, 0.0, False)])
+def test_crossing_the_drives_still_draw_is_retired_when_its_cells_saw_no_paint(store, err, shift, retired):
+    """The network's anchored query copies a deleted crossing from the prior, so every drive still draws it (in
+    place, or drifted by more than the replace tolerance); its own cells read erroneous. The cells decide: a
+    retire (flagged for the reviewer), never a replace, but nothing where they read reliable."""
+    copy = shapely.affinity.translate(S.C1, xoff=shift)
     for i in range(3):
-        S.add_traversal(store, f"log{i}", S.road_world(with_crosswalk=True), seed=50 + i)
+        S.add_traversal(store, f"log{i}", [(2, S.B1), (2, S.B2), (0, S.D1), (1, copy)], seed=50 + i)
     for g in (S.B1, S.B2, S.D1):
         S.write_cells(store, g.intersection(shapely.box(0, 0, 50, 50)), 3, rel=0.9, err=0.05)
     S.write_cells(store, S.C1, 3, rel=0.95 - err, err=err)
@@ -198,4 +200,4 @@ def test_crossing_the_drives_still_draw_is_retired_when_its_cells_saw_no_paint(s
     else:
         assert ops == []
     ops_off, _ = diff_group(store, S.REGION, [S.TILE], PatchConfig(retire_copied_crossings=False))
-    assert ops_off == []  # the rule off: a crossing the drives drew is kept
+    assert all(op.kind != "retire" for op in ops_off)  # the rule off: a crossing the drives drew is kept

@@ -79,6 +79,8 @@ class PatchConfig:
     # own cells say it is gone (`retire_min_*` above): PriorMaskMap's vectors keep a deleted crossing (drawn by
     # 8 of 9 and 10 of 10 drives on AV2 7fab2350) where PACE finds 70 % of its cells erroneous
     retire_copied_crossings: bool = True
+    copy_iou_min: float = 0.5  # ... a drawn crossing overlapping the prior's this much is a copy of it, drifted or
+    #                            not (a crossing moved by half its ~4 m width overlaps its old place by ~1/3)
     exclusive_margin_m: float = 0.75  # an element's cells this near another prior element are not its own
     #                                   evidence: a 0.5 m cell's centre is <= 0.35 m from a line in it, plus
     #                                   one 0.3 m BEV pixel of line width
@@ -208,6 +210,11 @@ def element_unseen(store: MapStore, region: str, element_id: str, tile_ids: list
     looked = [(s, m) for _, s, m in rows if s >= cfg.retire_vec_seen_share * length_m and s > 0]
     unseen = sum(1 for s, m in looked if m >= cfg.retire_vec_missing_share * s)
     return {"looked": len(looked), "unseen": unseen, "unseen_share": unseen / len(looked) if looked else 0.0}
+
+
+def _iou(a: BaseGeometry, b: BaseGeometry) -> float:
+    union = a.union(b).area
+    return float(a.intersection(b).area / union) if union > 0 else 0.0
 
 
 def _cells_say_gone(ev: dict[str, Any], cfg: PatchConfig) -> bool:
@@ -455,7 +462,7 @@ def diff_group(store: MapStore, region: str, tile_ids: list[int], cfg: PatchConf
         else:
             new = _splice(p.geom, [f.geom for f in fs])
         moved = group_displacement(new, p.geom, area, cfg.point_spacing_m)
-        if p.cls == PED_CROSSING and moved <= cfg.replace_tol_m and cfg.retire_copied_crossings:
+        if p.cls == PED_CROSSING and cfg.retire_copied_crossings and _iou(new, p.geom) >= cfg.copy_iou_min:
             others = shapely.union_all([q.geom for q in prior if q is not p])
             if _cells_say_gone(element_evidence(store, region, p.geom.intersection(area), cfg, others), cfg):
                 copied.add(j)
