@@ -453,7 +453,8 @@ def diff_group(store: MapStore, region: str, tile_ids: list[int], cfg: PatchConf
         by_prior.setdefault(j, []).append(i)
     hashes = {p.id: store.element_hash(p) for p in prior}
     # replace: matched, moved
-    copied: set[int] = set()  # crossings the drives drew where the prior has them, but whose cells saw no paint
+    copied: dict[int, dict[str, Any]] = {}  # crossings the drives drew where the prior has them, but whose cells
+    #                                        saw no paint -> their cell evidence (reused by the retire below)
     for j, fis in sorted(by_prior.items()):
         p = prior[j]
         fs = [fused[i] for i in fis]
@@ -464,8 +465,9 @@ def diff_group(store: MapStore, region: str, tile_ids: list[int], cfg: PatchConf
         moved = group_displacement(new, p.geom, area, cfg.point_spacing_m)
         if p.cls == PED_CROSSING and cfg.retire_copied_crossings and _iou(new, p.geom) >= cfg.copy_iou_min:
             others = shapely.union_all([q.geom for q in prior if q is not p])
-            if _cells_say_gone(element_evidence(store, region, p.geom.intersection(area), cfg, others), cfg):
-                copied.add(j)
+            ev = element_evidence(store, region, p.geom.intersection(area), cfg, others)
+            if _cells_say_gone(ev, cfg):
+                copied[j] = ev
                 continue
         if moved > cfg.replace_tol_m:
             ev = _fused_evidence(fs) | {"displacement_m": moved, "kind": "moved"}
@@ -473,14 +475,17 @@ def diff_group(store: MapStore, region: str, tile_ids: list[int], cfg: PatchConf
             ops.append(Op("replace", p.id, p.cls, geom=new, attrs=None, old_geom=p.geom, base_hash=hashes[p.id],
                           evidence=ev))
     # retire (or trim): unmatched prior with erroneous evidence on its cells, and the copied crossings above
-    matched = set(by_prior) - copied
+    matched = set(by_prior) - set(copied)
     retired: set[str] = set()
     for j, p in enumerate(prior):
         if j in matched:
             continue
         inside = p.geom.intersection(area)
-        others = shapely.union_all([q.geom for q in prior if q is not p])
-        ev = element_evidence(store, region, inside, cfg, others)
+        if j in copied:
+            ev = copied[j]
+        else:
+            others = shapely.union_all([q.geom for q in prior if q is not p])
+            ev = element_evidence(store, region, inside, cfg, others)
         outline = (lambda g: g.boundary.length if isinstance(g, Polygon) else g.length)
         by_cells = _cells_say_gone(ev, cfg)
         vec = element_unseen(store, region, p.id, tile_ids, outline(inside), cfg) if cfg.retire_by_vectors else None

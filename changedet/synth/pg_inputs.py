@@ -226,7 +226,7 @@ class PGFrameSet(FrameSet):
         f = self.frames
         sd = self.sd.raster(str(f.world[i]), f.poses[i], self.pg.sd_line_px)  # (1, H, W)
         shift = (0, 0)
-        exact = self.pg.sd_p_exact > 0 and np.random.default_rng(
+        exact = self.training and self.pg.sd_p_exact > 0 and np.random.default_rng(
             [self.seed, epoch, i, _SD_EXACT_STREAM]).uniform() < self.pg.sd_p_exact
         if self.training and self.pg.sd_jitter_m > 0 and not exact:
             seed = int(np.random.default_rng([self.seed, epoch, i, _SD_STREAM]).integers(2**62))
