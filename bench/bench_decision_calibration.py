@@ -9,8 +9,9 @@ the test set and choose nothing):
    per world, a no-change run (3 nights x `--random-drives` drives) and an 8-change run;
 2. every kept store re-decided for each pair of floors on the grid (`changedet.decide.decide_tiles`),
    scoring the `changed` tiles against the scenario's truth tiles (those the metrics grade);
-   (stage 1, vector votes off), then stage 2: the vector floors (`vec_min_m`, `vec_share`,
-   changedet.evidence.vectors) beside stage 1's pair and with the erroneous votes off;
+   (stage 1, vector and element votes off), then stage 2: the vector floors (`vec_min_m`, `vec_share`,
+   changedet.evidence.vectors) beside stage 1's pair and with the erroneous votes off; then stage 3: the
+   element floors (`elem_vote_share`, `elem_min_mass`: a crossing's own cells) beside the best so far;
 3. the recommended floors: no truly unchanged tile `changed` in any run, then the most true tiles
    found, then the fewest votes from unchanged tiles, then the lowest floors. Also printed: the
    share of unchanged rows that vote at each setting. `--reuse` re-decides the kept stores.
@@ -32,7 +33,7 @@ import numpy as np
 
 import sql as sql_files
 from changedet.bench.changes import REGION, ChangeBenchConfig, run_change_benchmark
-from changedet.decide import MODEL_DECISION, decide_tiles, tiles_in_state, traversal_votes
+from changedet.decide import MODEL_DECISION, decide_tiles, element_shares, tiles_in_state, traversal_votes
 from changedet.evidence.traversal import EvidenceConfig
 from changedet.night import NightConfig
 from mapstore.store import MapStore
@@ -42,6 +43,8 @@ ERR_MASSES = (4.0, 8.0, 12.0, 15.0, 20.0, 30.0)  # cell-equivalents (0.25 m^2 ea
 VEC_METRES = (5.0, 10.0, 15.0, 20.0, 30.0, 45.0)  # metres of disagreement (a crossing's outline is ~28 m)
 VEC_SHARES = (0.0, 0.1, 0.2, 0.3, 0.5)  # ... over the prior + new length the drive saw well in the tile
 PACE_OFF = 1.0  # vote_share no row reaches: stage 2 also scores the vector votes alone
+ELEM_SHARES = (0.4, 0.5, 0.6, 0.7, 0.8, 0.9)  # erroneous share of one crossing's own cells (a deleted one: 0.6-0.9)
+ELEM_MASSES = (1.0, 2.0, 4.0, 8.0)  # its own mass (metres x mean probability: a deleted crossing gives 1.5-6 a tile)
 N_CHANGES = 8  # changes in each world's change run (the issue's test mix size on Lanelet2)
 TRAVERSALS = 3  # traversals per change (issue 6: >= 3)
 RUNS_FILE = "runs.json"  # the kept runs' truth / observed tiles, beside their stores
@@ -89,20 +92,21 @@ def unchanged_rows(store: MapStore, unchanged: set[int]) -> dict[str, np.ndarray
     """The unchanged tiles' (tile, traversal) rows: the columns `traversal_votes` reads, each (R,)."""
     tab = store.con.execute(sql_files.read_sql("queries/evidence_tile_traversals.sql"), {"region": REGION}).fetchnumpy()
     keep = np.isin(np.asarray(tab["tile_id"], dtype=np.int64), list(unchanged))
-    return {k: np.asarray(tab[k])[keep] for k in ("cells_observed", "err_mass", "rel_mass", "vec_prior_m",
-                                                    "vec_missing_m", "vec_new_m")}
+    return {k: np.asarray(tab[k])[keep] for k in ("tile_id", "log_id", "cells_observed", "err_mass", "rel_mass",
+                                                    "vec_prior_m", "vec_missing_m", "vec_new_m")}
 
 
-def noise_vote_share(rows: dict[str, np.ndarray], cfg) -> float:
-    """Share of the valid rows that vote "changed" under `cfg`."""
+def noise_vote_share(rows: dict[str, np.ndarray], cfg, elem_share: np.ndarray | None = None) -> float:
+    """Share of the valid rows that vote "changed" under `cfg`; elem_share (R,): the rows' `element_shares`."""
     votes, valid = traversal_votes(rows["cells_observed"], rows["err_mass"], rows["rel_mass"], cfg,
-                                   vectors=(rows["vec_prior_m"], rows["vec_missing_m"], rows["vec_new_m"]))
+                                   vectors=(rows["vec_prior_m"], rows["vec_missing_m"], rows["vec_new_m"]),
+                                   elem_share=elem_share)
     return float((votes & valid).sum() / max(1, valid.sum()))
 
 
 def _floors(cfg) -> dict:
     return {"vote_share": cfg.vote_share, "min_err_mass": cfg.min_err_mass, "vec_min_m": cfg.vec_min_m,
-            "vec_share": cfg.vec_share}
+            "vec_share": cfg.vec_share, "elem_vote_share": cfg.elem_vote_share, "elem_min_mass": cfg.elem_min_mass}
 
 
 def sweep(runs: list[dict], configs: list) -> list[dict]:
@@ -114,14 +118,16 @@ def sweep(runs: list[dict], configs: list) -> list[dict]:
     rows = []
     for cfg in configs:
         tp = fp = fn = 0
-        for r in runs:
+        noise = []
+        for r, n in zip(runs, noise_rows):
             with MapStore.open(r["store"]) as store:
                 decide_tiles(store, REGION, cfg)
                 changed = tiles_in_state(store, REGION, "changed") - r["ignored"]
+                noise.append(noise_vote_share(n, cfg, element_shares(store, REGION, n["tile_id"], n["log_id"], cfg)))
             tp += len(changed & r["truth"])
             fp += len(changed - r["truth"])
             fn += len(r["truth"] - changed)
-        noise = np.mean([noise_vote_share(n, cfg) for n in noise_rows])
+        noise = np.mean(noise)
         rows.append(_floors(cfg) | {"tp": tp, "fp": fp, "fn": fn, "unchanged_rows_voting": round(float(noise), 4)})
     return rows
 
@@ -131,12 +137,13 @@ def recommend(rows: list[dict]) -> dict:
     tiles (each one moves a tile toward `suspect`), then the lowest floors."""
     clean = [r for r in rows if r["fp"] == 0] or rows
     return min(clean, key=lambda r: (r["fp"], -r["tp"], r["unchanged_rows_voting"], r["vote_share"],
-                                     r["min_err_mass"], r["vec_min_m"] or 0.0, r["vec_share"]))
+                                     r["min_err_mass"], r["vec_min_m"] or 0.0, r["vec_share"],
+                                     -(r["elem_vote_share"] or 1.0), r["elem_min_mass"]))
 
 
 def pace_grid() -> list:
     """Stage 1: the erroneous-share / mass floors alone (vector votes off)."""
-    return [replace(MODEL_DECISION, vote_share=a, min_err_mass=b, vec_min_m=None)
+    return [replace(MODEL_DECISION, vote_share=a, min_err_mass=b, vec_min_m=None, elem_vote_share=None)
             for a, b in itertools.product(VOTE_SHARES, ERR_MASSES)]
 
 
@@ -144,22 +151,33 @@ def vector_grid(pace: dict) -> list:
     """Stage 2: vector floors beside stage 1's PACE floors, and with PACE votes off (vote_share 1)."""
     out = []
     for share in (pace["vote_share"], PACE_OFF):
-        out += [replace(MODEL_DECISION, vote_share=share, min_err_mass=pace["min_err_mass"], vec_min_m=m, vec_share=f)
+        out += [replace(MODEL_DECISION, vote_share=share, min_err_mass=pace["min_err_mass"], vec_min_m=m, vec_share=f,
+                        elem_vote_share=None)
                 for m, f in itertools.product(VEC_METRES, VEC_SHARES)]
     return out
 
 
+def element_grid(best: dict) -> list:
+    """Stage 3: element floors (a crossing's own cells) beside the best PACE / vector floors so far."""
+    return [replace(MODEL_DECISION, vote_share=best["vote_share"], min_err_mass=best["min_err_mass"],
+                    vec_min_m=best["vec_min_m"], vec_share=best["vec_share"], elem_vote_share=a, elem_min_mass=b)
+            for a, b in itertools.product(ELEM_SHARES, ELEM_MASSES)]
+
+
 def _floors_text(r: dict) -> str:
     vec = f", vec_min_m {r['vec_min_m']}, vec_share {r['vec_share']}" if r["vec_min_m"] else ", vector votes off"
-    return f"vote_share {r['vote_share']}, min_err_mass {r['min_err_mass']}{vec}"
+    elem = (f", elem_vote_share {r['elem_vote_share']}, elem_min_mass {r['elem_min_mass']}" if r["elem_vote_share"]
+            else ", element votes off")
+    return f"vote_share {r['vote_share']}, min_err_mass {r['min_err_mass']}{vec}{elem}"
 
 
 def _table(rows: list[dict], best: dict) -> str:
-    lines = ["| vote_share | min_err_mass | vec_min_m | vec_share | tp | fp | fn | unchanged rows voting |",
-             "| --- | --- | --- | --- | --- | --- | --- | --- |"]
+    lines = ["| vote_share | min_err_mass | vec_min_m | vec_share | elem_vote_share | elem_min_mass | tp | fp | fn | "
+             "unchanged rows voting |", "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
     for r in rows:
         mark = " **<-**" if r is best else ""
         lines.append(f"| {r['vote_share']} | {r['min_err_mass']} | {r['vec_min_m'] or '-'} | {r['vec_share']} | "
+                     f"{r['elem_vote_share'] or '-'} | {r['elem_min_mass'] if r['elem_vote_share'] else '-'} | "
                      f"{r['tp']} | {r['fp']} | {r['fn']} | {100 * r['unchanged_rows_voting']:.1f} %{mark} |")
     return "\n".join(lines)
 
@@ -184,9 +202,12 @@ def main() -> None:
     pace = recommend(stage1)
     print("\nstage 1 (erroneous share and mass, vector votes off):\n" + _table(stage1, pace), flush=True)
     stage2 = sweep(runs, vector_grid(pace))
-    rows = stage1 + stage2
+    best2 = recommend(stage1 + stage2)
+    print("\nstage 2 (vector votes):\n" + _table(stage2, best2), flush=True)
+    stage3 = sweep(runs, element_grid(best2))
+    rows = stage1 + stage2 + stage3
     best = recommend(rows)
-    print("\nstage 2 (vector votes):\n" + _table(stage2, best))
+    print("\nstage 3 (element votes):\n" + _table(stage3, best))
     print(f"\nrecommended: {_floors_text(best)} (tp {best['tp']}, fp {best['fp']}, fn {best['fn']}); "
           f"PACE alone: {_floors_text(pace)} (tp {pace['tp']}, fp {pace['fp']})")
     if args.json_out:

@@ -15,6 +15,10 @@ The model (one tile, traversals k = 1..K that observed it well enough to vote):
 * with `vec_min_m` set (the network preset), a traversal also votes "changed" when its local map and the
   prior disagree over at least `vec_min_m` metres (prior lines it looked at and did not see, plus vectors
   the prior lacks; `changedet.evidence.vectors`) that are at least `vec_share` of what it saw there;
+* with `elem_vote_share` set (the network preset), a traversal also votes "changed" when PACE found the own cells
+  of one prior crossing (its outline away from other prior elements) at least `elem_vote_share` erroneous over at
+  least `elem_min_mass` of mass (`changedet.evidence.vectors`, table `element_traversals`): a deleted crossing is
+  ~8 % of a tile with four long lines, below `vote_share`, and 60-80 % of its own cells;
 * votes are conditionally independent given C with hit rate h = P(v = 1 | C) and false-alarm
   rate f = P(v = 1 | not C), so the log-odds of C are
       L = logit(prior_change) + sum_k w_k * (v_k log(h / f) + (1 - v_k) log((1 - h) / (1 - f)));
@@ -46,6 +50,7 @@ import pyarrow as pa
 
 import sql as sql_files
 from mapstore import tiles
+from mapstore.elements import PED_CROSSING
 
 STATES = ("unchanged", "suspect", "changed", "patched")
 CHANGED_STATES = ("changed", "patched")  # the states changed_tile_state holds (its CHECK, sql/migrations/003)
@@ -77,6 +82,13 @@ class DecisionConfig:
     #     cells alone reach the targets, DecisionConfig's defaults are left as they were measured)
     vec_min_m: float | None = None
     vec_share: float = 0.0
+    # --- element votes: a traversal also votes "changed" when the own cells of one prior element of
+    #     `elem_classes` (sql/migrations/005) read >= elem_vote_share erroneous over >= elem_min_mass (metres x mean
+    #     probability along its outline); None = off (the oracle's cells carry a deleted crossing in the tile share)
+    elem_vote_share: float | None = None
+    elem_min_mass: float = 1.0  # metres x mean P: a deleted crossing gives 1.5-6 per tile it lies in (its ~28 m
+    #                             outline, ~10-20 m of it away from other lines, at P(err) ~0.2-0.4 per 0.5 m cell)
+    elem_classes: tuple[int, ...] = (PED_CROSSING,)  # deleted dividers / boundaries already carry the tile share
     # --- decisions ---
     min_traversals: int = 3  # independent traversals voting "changed" before a tile can be changed (issue 6)
     changed_posterior: float = 0.9  # P(C | votes) for `changed`
@@ -98,6 +110,10 @@ class DecisionConfig:
             raise ValueError(f"DecisionConfig.vec_min_m must be > 0 or None (off), got {self.vec_min_m}")
         if not 0.0 <= self.vec_share <= 1.0:
             raise ValueError(f"DecisionConfig.vec_share must be in [0, 1], got {self.vec_share}")
+        if self.elem_vote_share is not None and not 0.0 < self.elem_vote_share <= 1.0:
+            raise ValueError(f"DecisionConfig.elem_vote_share must be in (0, 1] or None (off), got {self.elem_vote_share}")
+        if self.elem_min_mass < 0:
+            raise ValueError(f"DecisionConfig.elem_min_mass must be >= 0, got {self.elem_min_mass}")
 
     @classmethod
     def for_source(cls, name: str) -> DecisionConfig:
@@ -116,19 +132,22 @@ NETWORK_SOURCES = ("model", "pgmapnet")  # frame sources whose PACE comes from t
 # Decisions for network frames (PriorMaskMap PACE), calibrated on the TRAINING geography only (the validation
 # maps in shared/data are the test set and were not used), for the shipped checkpoint (the nightly recipe,
 # models/weights/priormaskmap_tiny.json):
-#   .venv/bin/python -m bench.bench_decision_calibration --worlds osm:kotka,osm:<shared data>/osm/krems.osm.gz
-# (two training towns; per world a no-change run with 3 nights x 8 random drives and an 8-change run, seed 0,
-# auto-apply off so no patch resets evidence; the kept stores re-decided over a grid of floors). This checkpoint
-# is quiet on unchanged tiles: at 0.06 / 4 none of their (tile, traversal) rows vote (0.1 % at 0.04), none turn
-# `changed`, and 16 of the 26 changed tiles are found (0.04 - 0.08 with mass 4; mass 8 - 15 finds 15). The rule
-# (no false tile, then the most true tiles, then the fewest noise votes, then the lowest floors) gives 0.06 / 4.
-# The paper-recipe checkpoint needed 0.10 / 20 and found 1 of 25 (docs/results.md "Nightly recipe (issue 15)").
-# Vector votes (`vec_min_m`) were swept too (stage 2 of the same command): they add no true tile at any floor
-# and add noise votes (up to 4.3 % of unchanged rows); they stay off.
+#   .venv/bin/python -m bench.bench_decision_calibration \
+#       --worlds osm:kotka,osm:<shared data>/osm/krems.osm.gz,osm:<shared data>/osm/monaco.osm.gz
+# (three training towns; per world a no-change run with 3 nights x 8 random drives and an 8-change run, seed 0,
+# auto-apply off so no patch resets evidence; the kept stores re-decided over a grid of floors). Over the 37
+# changed tiles: the tile share at 0.04 / 4 finds 25 with no false tile (0.06 finds 24; 0.1 % of the unchanged
+# tiles' rows vote); element votes (a crossing's own cells) at 0.4-0.6 add 2 more (two deleted crossings), still
+# with no false tile, 0.7-0.8 add 1, 0.9 none; mass floors 1-2 find the same, 4-8 none. The rule (no false tile,
+# then the most true tiles, then the fewest noise votes, then the lowest tile floors and the strictest element
+# share) gives 0.04 / 4 and elements 0.6 / 1. Vector votes (`vec_min_m`, stage 2 of the same command) add no
+# true tile at any floor and add noise votes; they stay off.
 MODEL_DECISION = DecisionConfig(
-    vote_share=0.06,  # erroneous share; 0.04-0.08 find the same tiles at this mass floor, 0.06 with no noise vote
-    min_err_mass=4.0,  # erroneous mass (cell-equivalents, 1 m^2); 8-15 lose 1-2 changed tiles
+    vote_share=0.04,  # erroneous share of the tile's occupied mass; 0.06 loses one changed tile
+    min_err_mass=4.0,  # erroneous mass (cell-equivalents, 1 m^2); 8-15 lose 1-3 changed tiles
     err_cell_level=0.5,  # the cell level of the no-vote cap: unchanged from the oracle's
+    elem_vote_share=0.6,  # erroneous share of one crossing's own cells; 0.4-0.6 find the same tiles, 0.9 none
+    elem_min_mass=1.0,  # its own mass (metres x mean P); 4 loses both deleted crossings
     # hit / false-alarm rates stay the oracle's: with these floors the measured false-alarm rate per vote is
     # ~0.001 (< the 0.05 assumed), so each vote is weighed conservatively
 )
@@ -159,8 +178,8 @@ class TileDecision:
 
 def traversal_votes(cells_observed: np.ndarray, err_mass: np.ndarray, rel_mass: np.ndarray,
                     config: DecisionConfig = DecisionConfig(), coverage: np.ndarray | None = None,
-                    vectors: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
-                    ) -> tuple[np.ndarray, np.ndarray]:
+                    vectors: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
+                    elem_share: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Per (tile, traversal) row: (votes (N,) bool "changed", valid (N,) bool "cast a vote at all").
 
     coverage: (N,) cells observed relative to the tile's best-covering traversal (`tile_coverage`);
@@ -168,6 +187,8 @@ def traversal_votes(cells_observed: np.ndarray, err_mass: np.ndarray, rel_mass: 
     vectors: (prior_m, missing_m, new_m), each (N,) metres (`changedet.evidence.vectors`); used when
     `config.vec_min_m` is set: a row also votes when missing + new >= vec_min_m and >= vec_share of
     prior + new, and a tile whose prior is empty but where vectors were seen can vote at all.
+    elem_share: (N,) the highest erroneous share of one prior element's own cells (`element_shares`, 0 where
+    none); used when `config.elem_vote_share` is set: a valid row also votes when it reaches that share.
     """
     cfg = config
     cells_observed = np.asarray(cells_observed, dtype=np.float64)
@@ -178,6 +199,8 @@ def traversal_votes(cells_observed: np.ndarray, err_mass: np.ndarray, rel_mass: 
     valid = seen_enough & (occ >= cfg.min_occupied_mass)
     share = np.divide(err, occ, out=np.zeros_like(err), where=occ > 0)
     votes = valid & (share >= cfg.vote_share) & (err >= cfg.min_err_mass)
+    if cfg.elem_vote_share is not None and elem_share is not None:
+        votes |= valid & (np.asarray(elem_share, dtype=np.float64) >= cfg.elem_vote_share)
     if cfg.vec_min_m is not None and vectors is not None:
         vec_votes = vector_votes(*vectors, config=cfg) & seen_enough
         valid |= vec_votes
@@ -197,6 +220,22 @@ def vector_votes(prior_m: np.ndarray, missing_m: np.ndarray, new_m: np.ndarray,
     dis, seen = missing_m + new_m, prior_m + new_m
     share = np.divide(dis, seen, out=np.zeros_like(dis), where=seen > 0)
     return (dis >= config.vec_min_m) & (share >= config.vec_share)
+
+
+def element_shares(store, region: str, tile_id: np.ndarray, log_id: np.ndarray,
+                   config: DecisionConfig = DecisionConfig()) -> np.ndarray:
+    """(N,) for each (tile, log) row (tile_id (N,), log_id (N,)): the highest erroneous share of the own cells of
+    one prior element of `config.elem_classes` with >= `elem_min_mass` own mass; 0 where none (or votes off)."""
+    out = np.zeros(len(tile_id))
+    if config.elem_vote_share is None or len(tile_id) == 0:
+        return out
+    rows = store.con.execute(sql_files.query("evidence_element_vote_shares"),
+                             {"region": region, "classes": list(config.elem_classes),
+                              "min_m": config.elem_min_mass}).fetchall()
+    share = {(int(t), str(lg)): float(v) for t, lg, v in rows}
+    for i, key in enumerate(zip(np.asarray(tile_id, dtype=np.int64).tolist(), map(str, log_id))):
+        out[i] = share.get(key, 0.0)
+    return out
 
 
 def tile_coverage(tile_id: np.ndarray, cells_observed: np.ndarray) -> np.ndarray:
@@ -272,7 +311,8 @@ def decide_tiles(store, region: str, config: DecisionConfig = DecisionConfig(), 
     cells = np.asarray(tab["cells_observed"])
     votes, valid = traversal_votes(cells, np.asarray(tab["err_mass"]), np.asarray(tab["rel_mass"]), config,
                                    coverage=tile_coverage(tid, cells),
-                                   vectors=tuple(np.asarray(tab[f"vec_{k}_m"]) for k in ("prior", "missing", "new")))
+                                   vectors=tuple(np.asarray(tab[f"vec_{k}_m"]) for k in ("prior", "missing", "new")),
+                                   elem_share=element_shares(store, region, tid, np.asarray(tab["log_id"]), config))
     err = store.con.execute(sql_files.query("evidence_err_cell_traversals"),
                             {"region": region, "min_err": config.err_cell_level}).fetchnumpy()
     valid = cap_no_votes(tid, votes, valid, cells, np.asarray(err["tile_id"]), np.asarray(err["traversals"]))

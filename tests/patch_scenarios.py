@@ -145,5 +145,6 @@ def divider_moved(store: MapStore, n_logs: int = 3) -> None:
 def write_element_views(store: MapStore, element_id: str, logs: dict[str, float], seen_m: float,
                         tile: int = TILE) -> None:
     """Vector evidence of a prior element: each log saw `seen_m` of it well and found no vector for logs[log] metres."""
-    store.con.executemany("INSERT INTO element_traversals VALUES (?, ?, ?, ?, ?, ?)",
+    store.con.executemany("INSERT INTO element_traversals (region, tile_id, element_id, log_id, seen_m, missing_m) "
+                          "VALUES (?, ?, ?, ?, ?, ?)",
                           [(REGION, tile, element_id, lid, seen_m, miss) for lid, miss in logs.items()])

@@ -237,7 +237,8 @@ def run_change_benchmark(map_source: str | Sequence[str], n_changes: int, traver
     res["decision"] = {"preset": _preset_name(decision),
                        "vote_share": decision.vote_share, "min_err_mass": decision.min_err_mass,
                        "err_cell_level": decision.err_cell_level, "vec_min_m": decision.vec_min_m,
-                       "vec_share": decision.vec_share}
+                       "vec_share": decision.vec_share, "elem_vote_share": decision.elem_vote_share,
+                       "elem_min_mass": decision.elem_min_mass}
     res[f"patch_geometry_error_{vectors_name}"] = {k: g[k] for k in ("median_m", "p90_m", "n", "unmatched")}
     res[f"patch_geometry_error_built_{vectors_name}"] = {k: res["patch_geometry_error_built"][k]
                                                          for k in ("median_m", "p90_m", "n", "unmatched")}

@@ -10,7 +10,8 @@ as Arrow tables (zero-copy from numpy) and merged with set-based SQL from `sql/q
   log) and the per-traversal means to the sums;
 * `tile_traversals`: one row per (tile, log);
 * `observations`: the traversal's local-map vectors as WKB plus bounding box;
-* `element_traversals`: per (tile, prior element, log) the vector evidence (`changedet.evidence.vectors`).
+* `element_traversals`: per (tile, prior element, log) the vector evidence and the PACE masses on the element's
+  own cells (`changedet.evidence.vectors`).
 
 `ingest_traversals` writes several logs in ONE transaction (the flow, as single writer, merges
 what its workers return); `ingest_traversal` is the one-log case.
@@ -180,7 +181,16 @@ def _elements_table(batch: list[tuple[str, TraversalEvidence, IngestMeta]]) -> p
         "log_id": pa.array([lid for lid, x in els for _ in range(len(x.tile_id))], type=pa.string()),
         "seen_m": np.concatenate([x.seen_m for _, x in els]).astype(np.float64),
         "missing_m": np.concatenate([x.missing_m for _, x in els]).astype(np.float64),
+        "cls": pa.array([None if x.cls is None else int(c) for _, x in els
+                         for c in (x.cls if x.cls is not None else x.tile_id)], type=pa.int8()),
+        "err_m": np.concatenate([_or_zero(x.err_m, x) for _, x in els]),
+        "rel_m": np.concatenate([_or_zero(x.rel_m, x) for _, x in els]),
     })
+
+
+def _or_zero(a: np.ndarray | None, x) -> np.ndarray:
+    """(E,) float64 `a`, zeros when not computed (an ElementEvidence made without own-cell masses)."""
+    return np.zeros(len(x.tile_id)) if a is None else np.asarray(a, dtype=np.float64)
 
 
 def _insert_elements(store, region, batch) -> None:

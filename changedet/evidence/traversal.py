@@ -81,6 +81,9 @@ class EvidenceConfig:
     #                               frames, is often not detected yet: no evidence. Relative, because the samples
     #                               per cell scale with the frame rate of the log
     vec_seen_quantile: float = 0.9
+    own_margin_m: float = 0.75  # a prior element's point this near another prior element is not its own (where a
+    #                             crossing meets a divider the cell reads reliable because of the divider; the same
+    #                             margin as PatchConfig.exclusive_margin_m)
 
 
 @dataclass
@@ -102,10 +105,15 @@ class ElementEvidence:
     element_id: np.ndarray  # (E,) object str: the prior element's id
     seen_m: np.ndarray  # (E,) float64 length of the element in cells the traversal saw well
     missing_m: np.ndarray  # (E,) float64 ... of it with no vector of the traversal near
+    cls: np.ndarray | None = None  # (E,) int64 the element's class; None = not computed
+    err_m: np.ndarray | None = None  # (E,) float64 PACE erroneous mass on the element's own well-seen length
+    rel_m: np.ndarray | None = None  # (E,) float64 ... reliable mass (metres x mean probability; module docstring
+    #                                  of changedet.evidence.vectors); None = not computed (counts as 0)
 
     @classmethod
     def empty(cls) -> ElementEvidence:
-        return cls(np.zeros(0, np.int64), np.zeros(0, dtype=object), np.zeros(0), np.zeros(0))
+        return cls(np.zeros(0, np.int64), np.zeros(0, dtype=object), np.zeros(0), np.zeros(0),
+                   np.zeros(0, np.int64), np.zeros(0), np.zeros(0))
 
 
 @dataclass

@@ -16,7 +16,12 @@ prior is not. Per (tile, traversal):
 
 The first two are also kept per (tile, prior element) (`ElementEvidence`): patches retire a prior element
 that several drives looked at and did not see (`changedet.patches.build`), not only one whose cells PACE found
-erroneous.
+erroneous. Beside them, per (tile, prior element), what PACE said on the element's *own* well-seen length (its
+points farther than `own_margin_m` from any other prior element): `err_m` / `rel_m`, each point adding its
+length times its cell's mean P(erroneous) when that is >= `err_dominance` x mean P(reliable) (the tile masses'
+rule, `changedet.evidence.traversal`), else times mean P(reliable). A deleted crossing in a tile with four long
+lines is ~8 % of the tile's occupied mass and 60-80 % of its own; `changedet.decide` votes on the element share
+(`DecisionConfig.elem_vote_share`).
 
 Lengths are measured on points resampled every `vec_spacing_m` along each geometry (each point stands
 for its share of the length), matched by nearest point of the other set (a KD-tree per class). The
@@ -94,16 +99,38 @@ def min_seen_samples(ev: TraversalEvidence, config: EvidenceConfig = EvidenceCon
 
 
 def _well_seen(ev: TraversalEvidence, keys: np.ndarray, pts: np.ndarray, min_samples: float
-               ) -> tuple[np.ndarray, np.ndarray]:
-    """(P,) tile id of each point, (P,) bool: its global cell was seen in >= min_samples BEV samples.
-    keys: (N,) sorted global cell keys of ev's rows (tile_id * CELLS_IN_TILE + cell)."""
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(P,) tile id of each point, (P,) bool: its global cell was seen in >= min_samples BEV samples, (P,) the
+    row of ev holding that cell (meaningful where seen). keys: (N,) sorted global cell keys of ev's rows
+    (tile_id * CELLS_IN_TILE + cell)."""
     tid, cell = tiles.cell_of(pts[:, 0], pts[:, 1])
     q = tid * tiles.CELLS_IN_TILE + cell
     j = np.clip(np.searchsorted(keys, q), 0, max(len(keys) - 1, 0))
     seen = np.zeros(len(q), dtype=bool)
     if len(keys):
         seen = (keys[j] == q) & (ev.samples[j] >= min_samples)
-    return tid, seen
+    return tid, seen, j
+
+
+def own_points(pts: np.ndarray, owner: np.ndarray, margin: float) -> np.ndarray:
+    """(P,) bool: no point of another owner lies within `margin` metres. pts (P, 2), owner (P,)."""
+    own = np.ones(len(pts), dtype=bool)
+    if len(pts) < 2:
+        return own
+    pairs = cKDTree(pts).query_pairs(margin, output_type="ndarray")  # (K, 2) point pairs closer than margin
+    shared = pairs[owner[pairs[:, 0]] != owner[pairs[:, 1]]]
+    own[shared.ravel()] = False
+    return own
+
+
+def pace_masses(ev: TraversalEvidence, rows: np.ndarray, w: np.ndarray, config: EvidenceConfig = EvidenceConfig()
+                ) -> tuple[np.ndarray, np.ndarray]:
+    """(P,) erroneous and (P,) reliable mass of points standing for `w` (P,) metres each, in ev's cells `rows`
+    (P,): a point adds w x mean P(err) when that is >= err_dominance x mean P(rel), else w x mean P(rel)."""
+    err = ev.mean_err[rows].astype(np.float64)
+    rel = ev.mean_rel[rows].astype(np.float64)
+    dominant = err >= config.err_dominance * rel
+    return w * err * dominant, w * rel * ~dominant
 
 
 def _unmatched(a_pts: np.ndarray, a_cls: np.ndarray, b_pts: np.ndarray, b_cls: np.ndarray, tol: float) -> np.ndarray:
@@ -140,8 +167,8 @@ def vector_disagreement(ev: TraversalEvidence, prior: Sequence[MapElement], obse
              else np.zeros(0, np.int64))
     need = min_seen_samples(ev, cfg)
     keys = ev.tile_id * tiles.CELLS_IN_TILE + ev.cell  # (N,) sorted: rows are sorted by (tile_id, cell)
-    p_tid, p_seen = _well_seen(ev, keys, p_pts, need)
-    o_tid, o_seen = _well_seen(ev, keys, o_pts, need)
+    p_tid, p_seen, p_row = _well_seen(ev, keys, p_pts, need)
+    o_tid, o_seen, _ = _well_seen(ev, keys, o_pts, need)
     missing, new = p_seen.copy(), o_seen.copy()  # only well-seen points are asked (a KD query each)
     missing[p_seen] = _unmatched(p_pts[p_seen], p_cls[p_seen], o_pts, o_cls, cfg.vec_match_tol_m)  # (P,)
     new[o_seen] = _unmatched(o_pts[o_seen], o_cls[o_seen], p_pts, p_cls, cfg.vec_match_tol_m)  # (O,)
@@ -153,20 +180,30 @@ def vector_disagreement(ev: TraversalEvidence, prior: Sequence[MapElement], obse
     ev.tile_vec_prior_m = per_tile(p_tid, p_w, p_seen)
     ev.tile_vec_missing_m = per_tile(p_tid, p_w, missing)
     ev.tile_vec_new_m = per_tile(o_tid, o_w, new)
-    ev.elements = _per_element(prior, p_tid[p_seen], p_own[p_seen], p_w[p_seen], missing[p_seen])
+    alone = own_points(p_pts, p_own, cfg.own_margin_m)  # (P,)
+    err_w, rel_w = pace_masses(ev, p_row[p_seen], p_w[p_seen], cfg)  # (S,) each
+    alone_seen = alone[p_seen]
+    ev.elements = _per_element(prior, p_tid[p_seen], p_own[p_seen], p_w[p_seen], missing[p_seen],
+                               err_w * alone_seen, rel_w * alone_seen)
     return ev
 
 
-def _per_element(prior: Sequence[MapElement], tid: np.ndarray, own: np.ndarray, w: np.ndarray,
-                 missing: np.ndarray) -> ElementEvidence:
-    """Seen / missing metres per (tile, element) from the well-seen prior points (each (S,))."""
+def _per_element(prior: Sequence[MapElement], tid: np.ndarray, owner: np.ndarray, w: np.ndarray,
+                 missing: np.ndarray, err_w: np.ndarray, rel_w: np.ndarray) -> ElementEvidence:
+    """Seen / missing metres and own PACE masses per (tile, element) from the well-seen prior points (each
+    (S,); err_w / rel_w are 0 on points that are not the element's own)."""
     if len(tid) == 0:
         return ElementEvidence.empty()
     n = len(prior)
     tiles_u, t_inv = np.unique(tid, return_inverse=True)
-    keys, inv = np.unique(t_inv.ravel() * n + own, return_inverse=True)  # (E,) one key per (tile, element)
+    keys, inv = np.unique(t_inv.ravel() * n + owner, return_inverse=True)  # (E,) one key per (tile, element)
     inv = inv.ravel()
+
+    def per_key(x: np.ndarray) -> np.ndarray:
+        return np.bincount(inv, weights=x, minlength=len(keys)).astype(np.float64)
+
     return ElementEvidence(tile_id=tiles_u[keys // n].astype(np.int64),
                            element_id=np.array([str(prior[i].id) for i in keys % n], dtype=object),
-                           seen_m=np.bincount(inv, weights=w, minlength=len(keys)),
-                           missing_m=np.bincount(inv, weights=w * missing, minlength=len(keys)))
+                           seen_m=per_key(w), missing_m=per_key(w * missing),
+                           cls=np.array([prior[i].cls for i in keys % n], dtype=np.int64),
+                           err_m=per_key(err_w), rel_m=per_key(rel_w))
