@@ -201,3 +201,18 @@ def test_crossing_the_drives_still_draw_is_retired_when_its_cells_saw_no_paint(s
         assert ops == []
     ops_off, _ = diff_group(store, S.REGION, [S.TILE], PatchConfig(retire_copied_crossings=False))
     assert all(op.kind != "retire" for op in ops_off)  # the rule off: a crossing the drives drew is kept
+
+
+def test_a_stub_with_two_erroneous_cells_is_not_retired(tmp_path):
+    """A 1 m piece of divider (two own cells) that reads erroneous beside a deleted crosswalk: the crosswalk is
+    retired, the stub is not (its two cells are no evidence: `retire_min_cells`)."""
+    stub = LineString([(40.2, 15.2), (41.0, 15.2)])  # two 0.5 m cells, > exclusive_margin_m from other lines
+    with MapStore.open(tmp_path / "stub.db") as store:
+        store.import_result(ImportResult(region=av2_city_region("PIT", S.REGION), source="scenario",
+                                         elements=S.prior_elements() + [MapElement("stub", 0, stub, {})]))
+        S.crosswalk_deleted(store)
+        S.write_cells(store, stub, 3, rel=0.35, err=0.6)
+        ops, _ = diff_group(store, S.REGION, [S.TILE])
+        assert [(o.kind, o.element_id) for o in ops] == [("retire", "c1")]
+        ops, _ = diff_group(store, S.REGION, [S.TILE], PatchConfig(retire_min_cells=2))
+        assert sorted((o.kind, o.element_id) for o in ops) == [("retire", "c1"), ("retire", "stub")]

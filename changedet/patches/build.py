@@ -21,7 +21,8 @@
          prior end point of the same class within `snap_tol_m` (stitching at the group's edge);
        * retire - a prior element with no match (or a crossing matched only by a copy of itself:
          `retire_copied_crossings`) whose cells in the group were observed by
-         >= `retire_min_traversals` traversals (on >= `retire_min_observed_share` of its cells)
+         >= `retire_min_traversals` traversals (on >= `retire_min_observed_share` of its cells, and on
+         >= `retire_min_cells` own cells)
          with an erroneous share >= `retire_min_err_share` of the occupied mass, or that
          >= `retire_min_traversals` drives looked at (>= `retire_vec_seen_share` of it in cells they saw
          well) and did not see (>= `retire_vec_missing_share` of that without a vector of theirs near;
@@ -70,6 +71,8 @@ class PatchConfig:
     retire_min_traversals: int = 3  # = decide.min_traversals: a cell needs that many traversals to count
     retire_min_observed_share: float = 0.5  # ... on at least half of the element's cells
     retire_min_err_share: float = 0.6  # erroneous / (erroneous + reliable) mass on those cells
+    retire_min_cells: int = 4  # ... and at least this many own cells (2 m of line): a 1 m stub's two cells beside
+    #                            other lines are no evidence (the tile vote's min_err_mass is 4 cells too)
     retire_inside_share: float = 0.8  # an element mostly outside the group is trimmed, not retired
     retire_vec_seen_share: float = 0.5  # a drive "looked at" an element when it saw half of it (inside the group) well
     retire_vec_missing_share: float = 0.8  # ... and "did not see it" when >= 80 % of that had no vector of its near
@@ -219,7 +222,8 @@ def _iou(a: BaseGeometry, b: BaseGeometry) -> float:
 
 def _cells_say_gone(ev: dict[str, Any], cfg: PatchConfig) -> bool:
     """An element's own cells (`element_evidence`) were seen well and are mostly erroneous."""
-    return ev["observed_share"] >= cfg.retire_min_observed_share and ev["err_share"] >= cfg.retire_min_err_share
+    return (ev["cells"] >= cfg.retire_min_cells and ev["observed_share"] >= cfg.retire_min_observed_share
+            and ev["err_share"] >= cfg.retire_min_err_share)
 
 
 def _retire_by_vectors(vec: dict[str, Any], cfg: PatchConfig) -> bool:
