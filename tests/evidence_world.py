@@ -33,3 +33,20 @@ def poses_along(x_start: float = 60.0, x_end: float = 190.0, step: float = 1.5, 
 def oracle_traversal(true_els, prior_els, seed: int, config: OracleConfig | None = None, poses=None):
     src = OracleFrameSource(config or OracleConfig(), seed=seed)
     return src.traversal(poses or poses_along(), WindowIndex(true_els), WindowIndex(prior_els))
+
+
+def store_at_migration(path, version: int):
+    """An open DuckDB connection to a new store file at `path` made by the migrations up to `version` only (a
+    store an older release wrote), holding the region 'road'; the caller adds rows and closes it."""
+    import duckdb
+
+    import sql as sql_files
+    from mapstore.crs import tmerc_region
+
+    con = duckdb.connect(str(path))
+    for m in sql_files.migrations():
+        if m.version <= version:
+            con.execute(m.sql)
+            con.execute("INSERT INTO schema_migrations (version) VALUES (?)", [m.version])
+    con.execute("INSERT INTO regions VALUES ('road', 'tmerc', ?, 0, 0)", [tmerc_region("road", 24.94, 60.17).crs])
+    return con

@@ -9,11 +9,18 @@ from datetime import datetime, timedelta
 
 import numpy as np
 import pytest
-from evidence_world import CROSSWALK, oracle_traversal, road_elements
+from evidence_world import CROSSWALK, oracle_traversal, road_elements, store_at_migration
 from shapely.geometry import LineString
 
 import sql as sql_files
-from changedet.decide import MODEL_DECISION, DecisionConfig, decide_tiles, element_shares, tiles_in_state, traversal_votes
+from changedet.decide import (
+    MODEL_DECISION,
+    DecisionConfig,
+    decide_tiles,
+    element_shares,
+    tiles_in_state,
+    traversal_votes,
+)
 from changedet.evidence.ingest import IngestMeta, ingest_traversal
 from changedet.evidence.traversal import traversal_evidence
 from changedet.evidence.vectors import own_points, vector_disagreement
@@ -100,15 +107,8 @@ def test_element_vote_floors():
 
 
 def test_stores_made_before_element_pace_upgrade_and_vote_nothing(tmp_path):
-    import duckdb
-
     path = tmp_path / "old.duckdb"
-    con = duckdb.connect(str(path))
-    for m in sql_files.migrations():
-        if m.version <= 4:
-            con.execute(m.sql)
-            con.execute("INSERT INTO schema_migrations (version) VALUES (?)", [m.version])
-    con.execute("INSERT INTO regions VALUES ('road', 'tmerc', ?, 0, 0)", [tmerc_region("road", 24.94, 60.17).crs])
+    con = store_at_migration(path, 4)
     con.execute("INSERT INTO tile_traversals (region, tile_id, log_id, cells_observed, prior_occupied, err_mass, "
                 "rel_mass, observed_at) VALUES ('road', 7, 'old-log', 4000, 600, 3.0, 300.0, ?)", [datetime(2024, 5, 1)])
     con.execute("INSERT INTO element_traversals VALUES ('road', 7, 'xw', 'old-log', 20.0, 0.0)")

@@ -9,7 +9,7 @@ from datetime import datetime, timedelta
 import numpy as np
 import pytest
 import shapely
-from evidence_world import CROSSWALK, oracle_traversal, road_elements
+from evidence_world import CROSSWALK, oracle_traversal, road_elements, store_at_migration
 from shapely.geometry import LineString, Polygon
 
 import sql as sql_files
@@ -140,15 +140,8 @@ def test_vector_evidence_is_stored_summarised_and_votes_in_the_network_preset(tm
 
 
 def test_stores_made_before_vector_evidence_upgrade_with_zeros(tmp_path):
-    import duckdb
-
     path = tmp_path / "old.duckdb"
-    con = duckdb.connect(str(path))
-    for m in sql_files.migrations():
-        if m.version <= 3:
-            con.execute(m.sql)
-            con.execute("INSERT INTO schema_migrations (version) VALUES (?)", [m.version])
-    con.execute("INSERT INTO regions VALUES ('road', 'tmerc', ?, 0, 0)", [tmerc_region("road", 24.94, 60.17).crs])
+    con = store_at_migration(path, 3)
     con.execute("INSERT INTO tile_traversals VALUES ('road', 7, 'old-log', 4000, 600, 30.0, 300.0, ?)",
                 [datetime(2024, 5, 1)])
     con.close()
