@@ -18,7 +18,9 @@
          geometry meets the unchanged prior at the group's edge; old and new geometry are both kept in
          the op;
        * add - a fused element with no prior match; line end points are snapped to the nearest
-         prior end point of the same class within `snap_tol_m` (stitching at the group's edge);
+         prior end point of the same class within `snap_tol_m` (stitching at the group's edge); and a
+         crossing painted where the prior and the fused vectors have nothing, from the pooled PACE cells
+         (`cell_crossings`, changedet.patches.cell_crossings; evidence `found_by: cells`);
        * retire - a prior element with no match (or a crossing matched only by a copy of itself:
          `retire_copied_crossings`) whose cells in the group were observed by
          >= `retire_min_traversals` traversals (on >= `retire_min_observed_share` of its cells, and on
@@ -51,6 +53,7 @@ from shapely.geometry.base import BaseGeometry
 from shapely.ops import substring
 
 import sql as sql_files
+from changedet.patches.cell_crossings import CellCrossingConfig, painted_crossings
 from changedet.patches.fuse import FuseConfig, FusedElement, ObservedVector, clip_to_area, fuse
 from changedet.patches.lifecycle import save_patch, supersede
 from changedet.patches.model import PATCH_STATUSES, PENDING, Patch, patch_confidence  # noqa: F401  (Patch is built here)
@@ -84,6 +87,9 @@ class PatchConfig:
     retire_copied_crossings: bool = True
     copy_iou_min: float = 0.5  # ... a drawn crossing overlapping the prior's this much is a copy of it, drifted or
     #                            not (a crossing moved by half its ~4 m width overlaps its old place by ~1/3)
+    # crossings painted where the prior has nothing, found in the pooled PACE cells (changedet.patches.cell_crossings)
+    # and added when no fused crossing is there: PriorMaskMap's vectors never draw them; None = off
+    cell_crossings: CellCrossingConfig | None = field(default_factory=CellCrossingConfig)
     exclusive_margin_m: float = 0.75  # an element's cells this near another prior element are not its own
     #                                   evidence: a 0.5 m cell's centre is <= 0.35 m from a line in it, plus
     #                                   one 0.3 m BEV pixel of line width
@@ -527,6 +533,16 @@ def diff_group(store: MapStore, region: str, tile_ids: list[int], cfg: PatchConf
         ev["confidence"] = _op_confidence(f.support, f.score, cfg)
         ops.append(Op("add", f"@{k}", f.cls, geom=geom, attrs={}, evidence=ev))
         k += 1
+    if cfg.cell_crossings is not None:
+        drawn = [f.geom for f in fused if f.cls == PED_CROSSING]
+        # every prior element counts, those retired above too: a deleted crossing's cells read erroneous as its own
+        for c in painted_crossings(store, region, tile_ids, prior_all, cfg.cell_crossings):
+            if any(c.geom.intersects(g) for g in drawn) or not c.geom.intersects(area):
+                continue  # the drives drew it (an add or a match above), or it lies outside the group
+            ev = {"found_by": "cells", "support": c.traversals, "cells": c.cells, "err_mean": round(c.err_mean, 3),
+                  "confidence": _op_confidence(c.traversals, c.err_mean, cfg)}
+            ops.append(Op("add", f"@{k}", PED_CROSSING, geom=c.geom, attrs={}, evidence=ev))
+            k += 1
     prov = {"base_version": base, "tiles": [int(t) for t in tile_ids], "logs": _group_logs(store, region, tile_ids),
             "observation_logs": sorted({o.log_id for o in obs}), "observations": len(obs),
             "fused": len(fused), "prior_elements": len(prior),
