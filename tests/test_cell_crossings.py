@@ -76,3 +76,15 @@ def test_config_is_checked():
         CellCrossingConfig(err_level=1.5)
     with pytest.raises(ValueError, match="min_cells"):
         CellCrossingConfig(min_cells=0)
+
+
+def test_a_fragment_one_drive_drew_does_not_hide_the_painted_crossing(store):
+    """One drive's vectors drew a 1 m^2 scrap of the new crossing: the crossing is still added from its cells
+    (and the scrap is left to vetting, which drops it for its single drive)."""
+    _drive_past(store, _stripes(34, 40, 10.5, 23.5))
+    S.add_traversal(store, "log-scrap", [(1, Polygon([(36, 15), (37, 15), (37, 16), (36, 16)]))], seed=70)
+    ops, _ = diff_group(store, S.REGION, [S.TILE])
+    found = [o for o in ops if o.kind == "add" and o.evidence.get("found_by") == "cells"]
+    assert len(found) == 1 and found[0].geom.intersection(NEW_XWALK).area / NEW_XWALK.area > 0.9
+    cfg = PatchConfig(cell_crossings=CellCrossingConfig(min_traversals=1))  # one drive now counts as drawing it
+    assert not [o for o in diff_group(store, S.REGION, [S.TILE], cfg)[0] if o.evidence.get("found_by") == "cells"]
