@@ -29,7 +29,7 @@ import json
 import time
 from collections import deque
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from datetime import UTC, datetime
 from itertools import pairwise
 from pathlib import Path
@@ -323,7 +323,10 @@ def update_region(store, region: str, config: NightConfig = NightConfig(), new_l
         if new_logs:
             decide_tiles(store, region, config.decision)
             tiles = bootstrap_tiles(store, region, config.bootstrap) if boot else None
-            upd.built = [p.patch_id for p in build_patches(store, region, config.patch, tile_ids=tiles)]
+            # a first map comes from the drives' vectors: PACE has no prior there, so its erroneous cells are no
+            # sign of paint the map lacks (changedet.patches.cell_crossings is for a prior that exists)
+            patch_cfg = replace(config.patch, cell_crossings=None) if boot else config.patch
+            upd.built = [p.patch_id for p in build_patches(store, region, patch_cfg, tile_ids=tiles)]
         upd.vetted = {p.patch_id: p.status for p in vet_candidates(store, region, vet_cfg)}
     if config.auto_apply:
         for p in list_patches(store, region, "approved"):

@@ -9,7 +9,9 @@ A bootstrap region (`MapStore.is_bootstrap`: an SD road layer and no imported HD
   tiles: the fused observations of all drives so far against the current map. On the first night
   every fused element is an add, and the applied patches are the region's first map version; on later
   nights the same diff replaces elements the growing evidence moved by more than `replace_tol_m`, adds
-  what new drives saw (the map grows where the fleet goes) and retires by cells, as anywhere.
+  what new drives saw (the map grows where the fleet goes) and retires by cells, as anywhere. Crossings are
+  not added from PACE cells there (`PatchConfig.cell_crossings` is off: with no prior, erroneous cells are
+  no sign of paint a map lacks).
 * **what the network sees**: PGMapNet's memory is the region's current map (the fused, vetted result of
   the earlier nights; `changedet.frames.pg_source.RegionContext`), on the first night none: SD anchors only.
 * **how it is vetted** (`bootstrap_vet`): the op rules stay (support from >= `min_support` drives, valid
