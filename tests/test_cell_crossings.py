@@ -58,9 +58,26 @@ def test_no_crossing_from_a_strip_from_too_few_drives_or_faint_cells(store, case
     cfg = PatchConfig(cell_crossings=None) if case == "off" else PatchConfig()
     ops, _ = diff_group(store, S.REGION, [S.TILE], cfg)
     assert not [o for o in ops if o.kind == "add"]
-    if case == "strip":  # what keeps it out is its width
-        narrow = PatchConfig(cell_crossings=CellCrossingConfig(min_width_m=0.5))
+    if case == "strip":  # what keeps it out is its shape
+        narrow = PatchConfig(cell_crossings=CellCrossingConfig(min_width_m=0.5, max_along_m=30.0, kerb_reach_m=12.0))
         assert [o.kind for o in diff_group(store, S.REGION, [S.TILE], narrow)[0]] == ["add"]
+
+
+def test_lines_moved_side_by_side_are_not_a_crossing(store):
+    """Three re-striped lines 2 m apart: their new cells merge into one group 4 m across the road, but 24 m
+    along it (`max_along_m`): no crossing."""
+    _drive_past(store, [LineString([(25, y), (49, y)]) for y in (11.5, 13.5, 15.5)])
+    assert not [o for o in diff_group(store, S.REGION, [S.TILE])[0] if o.kind == "add"]
+    long_ok = PatchConfig(cell_crossings=CellCrossingConfig(max_along_m=30.0, kerb_reach_m=12.0))
+    assert [o.kind for o in diff_group(store, S.REGION, [S.TILE], long_ok)[0]] == ["add"]
+
+
+def test_cells_that_stop_in_the_middle_of_the_road_are_not_a_crossing(store):
+    """A crossing runs from kerb to kerb: a group of cells 6 m x 5 m that reaches the kerb on one side only."""
+    _drive_past(store, _stripes(34, 40, 10.5, 15.5))
+    assert not [o for o in diff_group(store, S.REGION, [S.TILE])[0] if o.kind == "add"]
+    far_reach = PatchConfig(cell_crossings=CellCrossingConfig(kerb_reach_m=12.0))
+    assert [o.kind for o in diff_group(store, S.REGION, [S.TILE], far_reach)[0]] == ["add"]
 
 
 def test_cells_near_the_prior_are_its_own_evidence(store):

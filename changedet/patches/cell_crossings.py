@@ -27,7 +27,7 @@ import numpy as np
 import pyarrow as pa
 import shapely
 from scipy import ndimage
-from shapely.geometry import LineString, MultiPoint, Point, Polygon
+from shapely.geometry import LineString, Point, Polygon
 from shapely.geometry.base import BaseGeometry
 
 from mapstore import tiles
@@ -45,6 +45,9 @@ class CellCrossingConfig:
     min_cells: int = 20  # >= 5 m^2 of erroneous cells (training towns: new crossings give 23-90, noise none)
     min_width_m: float = 3.0  # the cells' smaller extent (along or across the road): crossings 4.9-6.4 m on the
     #                           training towns, the new place of a re-striped line 0.8-1.7 m
+    max_along_m: float = 9.0  # ... and its extent along the road at most this: crossings' cells span 5.8-6.5 m
+    #                           along it on the training towns, the new places of re-striped lines 20 m and more
+    #                           (several lines moved side by side merge into one group as wide as a crossing)
     road_search_m: float = 15.0  # the rectangle's sides follow the nearest prior line within this (the road)
     kerb_reach_m: float = 1.5  # ... and its ends across the road reach a kerb this far past its cells (the cells
     #                            within prior_margin_m of the kerb, and its blurred last stripe, are left out)
@@ -96,44 +99,43 @@ def _road_direction(centre: Point, lines: list[BaseGeometry], cfg: CellCrossingC
 
 
 def _to_kerb(centre: np.ndarray, direction: np.ndarray, end: float, kerbs: BaseGeometry | None,
-             cfg: CellCrossingConfig) -> float:
-    """`end` (metres from `centre` along `direction`) moved out to the first kerb within `kerb_reach_m` past it:
-    a crossing spans the road, and its cells within `prior_margin_m` of the kerb were left out as the kerb's."""
+             cfg: CellCrossingConfig) -> float | None:
+    """`end` (metres from `centre` along `direction`) moved out to the first kerb within `kerb_reach_m` past it
+    (a crossing spans the road, and its cells within `prior_margin_m` of the kerb were left out as the kerb's);
+    None when no kerb is that near."""
     if kerbs is None or kerbs.is_empty:
-        return end
+        return None
     ray = LineString([centre, centre + direction * (end + cfg.kerb_reach_m)])
     hit = ray.intersection(kerbs)
     if hit.is_empty:
-        return end
+        return None
     d = float(shapely.distance(shapely.points(shapely.get_coordinates(hit)), Point(centre)).min())
     return max(end, d)
 
 
-def _rectangle(x: np.ndarray, y: np.ndarray, along: np.ndarray | None, kerbs: BaseGeometry | None,
-               cfg: CellCrossingConfig) -> tuple[Polygon, float]:
+def _kerb_to_kerb(x: np.ndarray, y: np.ndarray, along: np.ndarray, kerbs: BaseGeometry | None,
+                  cfg: CellCrossingConfig) -> tuple[Polygon, float, float] | None:
     """The rectangle around the cells centred at (x, y) (each a 0.5 m square), its sides along and across the
-    road direction `along` (2,), reaching the kerbs across the road and `along_blur_m` inside the cells along it
-    (the minimum rotated rectangle where there is no road); and the cells' smaller extent (m), along or across
-    the road, before that. A crossing's stripe fragments fill its box unevenly, so the
-    minimum rectangle may turn 90 degrees."""
+    road direction `along` (2,), from kerb to kerb across the road and `along_blur_m` inside the cells along it;
+    with the cells' smaller extent (m, along or across the road) and their extent along the road (m), before
+    that. None when either end across the road meets no kerb: a crossing runs from kerb to kerb (every
+    inserted crossing of the training towns does; a group of noisy cells at an AV2 junction reaches none)."""
     half = tiles.CELL_SIZE / 2
-    if along is None:
-        rect = MultiPoint(np.column_stack([x, y])).buffer(half, cap_style="square").minimum_rotated_rectangle
-        c = np.asarray(rect.exterior.coords)[:4]  # (4, 2)
-        return rect, float(np.hypot(*np.diff(np.vstack([c, c[:1]]), axis=0).T).min())
     across = np.array([-along[1], along[0]])
     xy = np.column_stack([x, y])  # (N, 2)
     u, v = xy @ along, xy @ across  # (N,) each
     u0, u1 = u.min() - half, u.max() + half
-    width = float(min(u1 - u0, v.max() - v.min() + 2 * half))  # before the blur comes off
-    blur = min(cfg.along_blur_m, max(0.0, (u1 - u0 - cfg.min_width_m) / 2))  # never below min_width_m
-    u0, u1 = u0 + blur, u1 - blur
-    mid = 0.5 * (u0 + u1) * along + 0.5 * (v.min() + v.max()) * across  # (2,) the box's centre
+    width, length = float(min(u1 - u0, v.max() - v.min() + 2 * half)), float(u1 - u0)
+    mid = 0.5 * (u0 + u1) * along + 0.5 * (v.min() + v.max()) * across  # (2,) the cells' box centre
     vm = float(mid @ across)
-    v1 = vm + _to_kerb(mid, across, v.max() + half - vm, kerbs, cfg)
-    v0 = vm - _to_kerb(mid, -across, vm - (v.min() - half), kerbs, cfg)
+    up = _to_kerb(mid, across, v.max() + half - vm, kerbs, cfg)
+    down = _to_kerb(mid, -across, vm - (v.min() - half), kerbs, cfg)
+    if up is None or down is None:
+        return None
+    blur = min(cfg.along_blur_m, max(0.0, (u1 - u0 - cfg.min_width_m) / 2))  # never below min_width_m
+    u0, u1, v0, v1 = u0 + blur, u1 - blur, vm - down, vm + up
     corners = [u0 * along + v0 * across, u1 * along + v0 * across, u1 * along + v1 * across, u0 * along + v1 * across]
-    return Polygon(corners), width
+    return Polygon(corners), width, length
 
 
 def painted_crossings(store, region: str, tile_ids: list[int], prior: Sequence[MapElement],
@@ -164,8 +166,11 @@ def painted_crossings(store, region: str, tile_ids: list[int], prior: Sequence[M
         if m.sum() < cfg.min_cells:
             continue
         along = _road_direction(Point(x[m].mean(), y[m].mean()), lines, cfg)
-        rect, width = _rectangle(x[m], y[m], along, kerbs, cfg)
-        if width < cfg.min_width_m:
+        box = None if along is None else _kerb_to_kerb(x[m], y[m], along, kerbs, cfg)
+        if box is None:
+            continue  # no road to cross, or no kerb at an end
+        rect, width, length = box
+        if width < cfg.min_width_m or length > cfg.max_along_m:
             continue
         out.append(PaintedCrossing(rect, int(m.sum()), int(np.median(trav[m])), float(err[m].mean())))
     return out
