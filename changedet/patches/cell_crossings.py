@@ -63,7 +63,7 @@ class CellCrossingConfig:
 
 @dataclass(frozen=True)
 class PaintedCrossing:
-    geom: Polygon  # rotated rectangle around the group's cells (region frame)
+    geom: Polygon  # the rectangle along the road, kerb to kerb, around the group's cells (region frame)
     cells: int  # erroneous cells in the group
     traversals: int  # median traversals over those cells
     err_mean: float  # mean pooled P(err) over them
