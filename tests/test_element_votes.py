@@ -86,6 +86,11 @@ def test_crossing_element_votes_turn_its_tiles_changed_and_nothing_else(tmp_path
         assert (changed == xw) if deleted else not changed
         decide_tiles(store, "road", replace(ELEM_ONLY, elem_vote_share=None))
         assert not tiles_in_state(store, "road", "changed")
+        # what a map-ops engineer reads: the crossing's pooled own-cell share per tile (sql/views/06)
+        rows = store.con.execute("SELECT traversals, cls, err_share, max_traversal_err_share FROM element_evidence "
+                                 "WHERE element_id = 'xwalk'").fetchall()
+        assert rows and all(t == 3 and c == 1 for t, c, _, _ in rows)
+        assert all((share >= 0.8) if deleted else (share <= 0.1) for _, _, share, _ in rows)
 
 
 def test_element_vote_floors():
