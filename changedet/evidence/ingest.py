@@ -181,16 +181,10 @@ def _elements_table(batch: list[tuple[str, TraversalEvidence, IngestMeta]]) -> p
         "log_id": pa.array([lid for lid, x in els for _ in range(len(x.tile_id))], type=pa.string()),
         "seen_m": np.concatenate([x.seen_m for _, x in els]).astype(np.float64),
         "missing_m": np.concatenate([x.missing_m for _, x in els]).astype(np.float64),
-        "cls": pa.array([None if x.cls is None else int(c) for _, x in els
-                         for c in (x.cls if x.cls is not None else x.tile_id)], type=pa.int8()),
-        "err_m": np.concatenate([_or_zero(x.err_m, x) for _, x in els]),
-        "rel_m": np.concatenate([_or_zero(x.rel_m, x) for _, x in els]),
+        "cls": pa.array(np.concatenate([x.cls for _, x in els]).astype(np.int8), type=pa.int8()),
+        "err_m": np.concatenate([x.err_m for _, x in els]).astype(np.float64),
+        "rel_m": np.concatenate([x.rel_m for _, x in els]).astype(np.float64),
     })
-
-
-def _or_zero(a: np.ndarray | None, x) -> np.ndarray:
-    """(E,) float64 `a`, zeros when not computed (an ElementEvidence made without own-cell masses)."""
-    return np.zeros(len(x.tile_id)) if a is None else np.asarray(a, dtype=np.float64)
 
 
 def _insert_elements(store, region, batch) -> None:

@@ -105,10 +105,10 @@ class ElementEvidence:
     element_id: np.ndarray  # (E,) object str: the prior element's id
     seen_m: np.ndarray  # (E,) float64 length of the element in cells the traversal saw well
     missing_m: np.ndarray  # (E,) float64 ... of it with no vector of the traversal near
-    cls: np.ndarray | None = None  # (E,) int64 the element's class; None = not computed
-    err_m: np.ndarray | None = None  # (E,) float64 PACE erroneous mass on the element's own well-seen length
-    rel_m: np.ndarray | None = None  # (E,) float64 ... reliable mass (metres x mean probability; module docstring
-    #                                  of changedet.evidence.vectors); None = not computed (counts as 0)
+    cls: np.ndarray  # (E,) int64 the element's class
+    err_m: np.ndarray  # (E,) float64 PACE erroneous mass on the element's own well-seen length
+    rel_m: np.ndarray  # (E,) float64 ... reliable mass (metres x mean probability; module docstring of
+    #                    changedet.evidence.vectors)
 
     @classmethod
     def empty(cls) -> ElementEvidence:
@@ -140,7 +140,8 @@ class TraversalEvidence:
     tile_vec_prior_m: np.ndarray | None = None  # (T,) prior length in well-seen cells
     tile_vec_missing_m: np.ndarray | None = None  # (T,) ... of it with no traversal vector near
     tile_vec_new_m: np.ndarray | None = None  # (T,) traversal vector length with no prior element near
-    elements: ElementEvidence | None = None  # per (tile, prior element) seen / missing metres; None = not computed
+    elements: ElementEvidence | None = None  # per (tile, prior element) seen / missing metres, own PACE masses;
+    #                                         None = not computed
 
     def vec(self, name: str) -> np.ndarray:
         """(T,) float64 vector-evidence column `name` (prior / missing / new), zeros when not computed."""

@@ -538,8 +538,8 @@ def diff_group(store: MapStore, region: str, tile_ids: list[int], cfg: PatchConf
         drawn = [f.geom for f in fused if f.cls == PED_CROSSING and f.support >= cfg.cell_crossings.min_traversals]
         # every prior element counts, those retired above too: a deleted crossing's cells read erroneous as its own
         for c in painted_crossings(store, region, tile_ids, prior_all, cfg.cell_crossings):
-            if any(c.geom.intersects(g) for g in drawn) or not c.geom.intersects(area):
-                continue  # the drives drew it, or it lies outside the group
+            if any(c.geom.intersects(g) for g in drawn):
+                continue  # the drives drew it (its cells are the group's tiles', so it lies in the group)
             ev = {"found_by": "cells", "support": c.traversals, "cells": c.cells, "err_mean": round(c.err_mean, 3),
                   "confidence": _op_confidence(c.traversals, c.err_mean, cfg)}
             ops.append(Op("add", f"@{k}", PED_CROSSING, geom=c.geom, attrs={}, evidence=ev))
