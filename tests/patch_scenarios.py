@@ -134,11 +134,15 @@ def shifted_d1() -> LineString:
     return LineString(np.column_stack([x, 17 + ramp]))
 
 
-def divider_moved(store: MapStore, n_logs: int = 3) -> None:
+def divider_moved(store: MapStore, n_logs: int = 3, new_paint_err: float = 0.4) -> None:
+    """d1 re-striped (`shifted_d1`): the traversals draw it there, its old cells read half erroneous, and the
+    new paint reads `new_paint_err` erroneous (a true line the prior lacks)."""
     for i in range(n_logs):
         add_traversal(store, f"log{i}", [(2, B1), (2, B2), (0, shifted_d1()), (1, C1)], seed=20 + i,
                       when=NOW - timedelta(hours=i))
-    write_cells(store, D1.intersection(shapely.box(0, 0, 50, 50)), n_logs, rel=0.4, err=0.5)
+    box = shapely.box(0, 0, 50, 50)
+    write_cells(store, shifted_d1().intersection(box), n_logs, rel=0.05, err=new_paint_err)
+    write_cells(store, D1.intersection(box), n_logs, rel=0.4, err=0.5)
     set_tile(store, support=n_logs)
 
 

@@ -104,6 +104,14 @@ def test_moved_divider_is_replaced_and_stitched_to_the_unchanged_prior(store):
     assert op.geom.intersection(shapely.box(55, 0, 150, 50)).equals(LineString([(55, 17), (150, 17)]))
 
 
+def test_a_move_records_what_the_cells_say_at_its_new_place(store):
+    S.divider_moved(store, new_paint_err=0.4)
+    (op,) = build_patches(store, S.REGION)[0].ops
+    place = op.evidence["new_place"]
+    # the 1 m shift over 20 m (plus tapers) leaves ~40 cells the old line does not pass through
+    assert place["observed_cells"] >= 20 and place["err_mean"] == pytest.approx(0.4, abs=0.01)
+
+
 def test_unchanged_road_gets_nothing(store):
     for i in range(3):
         S.add_traversal(store, f"log{i}", S.road_world(), seed=30 + i)

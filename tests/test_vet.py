@@ -1,12 +1,14 @@
-"""Vetting rules: support, geometry, length, reliable cells, spread, continuity, size limits."""
+"""Vetting rules: support, geometry, length, reliable cells, paint at a move's new place, spread, continuity,
+size limits."""
 
 from __future__ import annotations
 
 import patch_scenarios as S
 import pytest
+import shapely
 from shapely.geometry import LineString, Polygon
 
-from changedet.patches.build import Patch, build_patches
+from changedet.patches.build import Patch, build_patches, diff_group
 from changedet.patches.lifecycle import load_patch
 from changedet.patches.vet import VetConfig, op_reasons, vet, vet_candidates
 from mapstore.versioning import Op
@@ -98,3 +100,55 @@ def test_retiring_most_of_a_tile_needs_manual_approval(store):
     assert res.status == "needs_review" and any("retires 3 of its 4 elements" in r for r in res.reasons)
     assert vet(store, patch_of(*ops), VetConfig(max_retire_share=0.8)).status == "approved"
     assert vet(store, patch_of(*ops), VetConfig(max_ops=2)).status == "needs_review"
+
+
+def test_a_move_is_kept_where_its_new_place_reads_as_new_paint(store):
+    S.divider_moved(store, new_paint_err=0.4)
+    build_patches(store, S.REGION)
+    (v,) = vet_candidates(store, S.REGION)
+    assert v.status == "approved" and [op.kind for op in v.ops] == ["replace"]
+
+
+def test_a_network_line_sitting_off_an_unchanged_line_moves_nothing(store):
+    # the drives draw d1 0.6 m off where it is; the tile is flagged for another reason; PACE sees no paint at
+    # the drawn place (its cells read empty) and its old cells stay mostly reliable
+    off = shapely.offset_curve(S.D1, 0.6)
+    for i in range(3):
+        S.add_traversal(store, f"log{i}", [(2, S.B1), (2, S.B2), (0, off), (1, S.C1)], seed=40 + i)
+    box = shapely.box(0, 0, 50, 50)
+    S.write_cells(store, off.intersection(box), 3, rel=0.02, err=0.03)
+    S.write_cells(store, S.D1.intersection(box), 3, rel=0.8, err=0.1)
+    S.set_tile(store)
+    (p,) = build_patches(store, S.REGION)
+    assert [(op.kind, op.element_id) for op in p.ops] == [("replace", "d1")]  # the builder proposes the move
+    (v,) = vet_candidates(store, S.REGION)
+    assert v.status == "rejected"
+    assert any("d1: its new place reads erroneous 0.03 < 0.15" in r for r in v.reasons)
+    # a move whose new place nobody saw well is not confirmed either
+    S.write_cells(store, off.intersection(box), 2, rel=0.02, err=0.9)
+    ops, _ = diff_group(store, S.REGION, [S.TILE])
+    assert any("cell(s) of its new place seen well < 4" in r for r in vet(store, patch_of(*ops)).reasons)
+
+
+def test_a_crossing_the_drives_draw_needs_paint_at_its_place(store):
+    new = Polygon([(32, 10.5), (36, 10.5), (36, 23.5), (32, 23.5)])  # a second crossing, 8 m past c1
+    for i in range(3):
+        S.add_traversal(store, f"log{i}", S.road_world() + [(1, new)], seed=50 + i)
+    box = shapely.box(0, 0, 50, 50)
+    for g in (S.B1, S.B2, S.D1, S.C1):
+        S.write_cells(store, g.intersection(box), 3, rel=0.9, err=0.05)
+    S.set_tile(store)
+    (p,) = build_patches(store, S.REGION)
+    (add,) = [op for op in p.ops if op.kind == "add"]
+    assert add.cls == 1 and add.evidence["new_place"]["observed_cells"] == 0  # nobody's cells saw paint there
+    assert any("nothing there confirms it" in r for r in vet(store, p).reasons)
+    S.write_cells(store, new, 3, rel=0.02, err=0.45)  # PACE reads its bars as paint the prior lacks
+    ops, _ = diff_group(store, S.REGION, [S.TILE])
+    assert vet(store, patch_of(*ops)).status == "approved"
+
+
+def test_a_move_without_new_place_evidence_is_not_judged_by_it(store):
+    # a replace made by hand (or stored before the rule) carries no `new_place`: the rule has nothing to judge
+    op = Op("replace", "d1", 0, geom=S.shifted_d1(), attrs=None, old_geom=S.D1,
+            evidence={"support": 3, "spread_m": 0.05, "kind": "moved"})
+    assert op_reasons(op, VetConfig()) == []

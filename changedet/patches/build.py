@@ -93,6 +93,9 @@ class PatchConfig:
     exclusive_margin_m: float = 0.75  # an element's cells this near another prior element are not its own
     #                                   evidence: a 0.5 m cell's centre is <= 0.35 m from a line in it, plus
     #                                   one 0.3 m BEV pixel of line width
+    new_place_margin_m: float = 0.45  # a moved line's own cells at its new place: farther than this from its old
+    #                                   place and the other prior elements, i.e. cells they do not pass through
+    #                                   (a 0.5 m cell's centre is <= 0.35 m from a line in it) plus 0.1 m
     min_trim_length_m: float = 2.0  # a trimmed remainder shorter than this: retire the whole element
     split_min_run_m: float = 3.0  # a fused line is cut where its nearest prior line changes (a chain of prior
     #                               segments, a short corner joining a long kerb); runs shorter than this
@@ -173,40 +176,58 @@ def _cells_of(geom: BaseGeometry, spacing: float) -> tuple[np.ndarray, np.ndarra
 
 
 def element_evidence(store: MapStore, region: str, geom: BaseGeometry, cfg: PatchConfig,
-                     others: BaseGeometry | None = None) -> dict[str, Any]:
+                     others: BaseGeometry | None = None, margin_m: float | None = None) -> dict[str, Any]:
     """What the traversals' cell evidence says about a prior element's own cells (within `geom`).
 
-    Cells whose centre lies within `exclusive_margin_m` of `others` (the other prior elements) are left
-    out: where a crossing meets a divider the cell is reliable because of the divider. Returns cells,
-    observed_share (cells seen by >= retire_min_traversals), traversals (median over the cells, 0 if
-    unseen), err_share and rel_share of the occupied mass over the observed cells."""
+    Cells whose centre lies within `margin_m` (default `exclusive_margin_m`) of `others` (the other prior
+    elements) are left out: where a crossing meets a divider the cell is reliable because of the divider.
+    Returns cells, observed_cells and observed_share (cells seen by >= retire_min_traversals), traversals
+    (median over the cells, 0 if unseen), err_share and rel_share of the occupied mass over the observed
+    cells, and err_mean, the mean P(erroneous) over them (empty mass included)."""
+    margin = cfg.exclusive_margin_m if margin_m is None else margin_m
     tid, cell = _cells_of(geom, tiles.CELL_SIZE / 2)
     if others is not None and not others.is_empty and len(tid):
         cx, cy = tiles.cell_center(tid, cell)
-        own = shapely.distance(shapely.points(np.column_stack([cx, cy])), others) > cfg.exclusive_margin_m
+        own = shapely.distance(shapely.points(np.column_stack([cx, cy])), others) > margin
         tid, cell = tid[own], cell[own]
-    out = {"cells": len(tid), "observed_share": 0.0, "traversals": 0, "err_share": 0.0, "rel_share": 0.0}
+    out = {"cells": len(tid), "observed_cells": 0, "observed_share": 0.0, "traversals": 0, "err_share": 0.0,
+           "rel_share": 0.0, "err_mean": 0.0}
     if len(tid) == 0:
         return out
     store.con.register("_el_cells", pa.table({"tile_id": tid, "cell": cell.astype(np.int32)}))
     try:
         rows = store.con.execute(
-            "SELECT c.traversals, c.sum_rel, c.sum_err FROM _el_cells q JOIN cell_evidence c ON c.region = ? "
-            "AND c.tile_id = q.tile_id AND c.cell = q.cell", [region]).fetchall()
+            "SELECT c.traversals, c.sum_rel, c.sum_err, c.sum_empty FROM _el_cells q JOIN cell_evidence c "
+            "ON c.region = ? AND c.tile_id = q.tile_id AND c.cell = q.cell", [region]).fetchall()
     finally:
         store.con.unregister("_el_cells")
     trav = np.zeros(len(tid))
     if rows:
-        arr = np.array(rows, dtype=np.float64)  # (R, 3)
+        arr = np.array(rows, dtype=np.float64)  # (R, 4): traversals, sum_rel, sum_err, sum_empty
         trav[: len(arr)] = arr[:, 0]
         seen = arr[:, 0] >= cfg.retire_min_traversals
-        rel, err = arr[seen, 1].sum(), arr[seen, 2].sum()
+        rel, err, empty = arr[seen, 1].sum(), arr[seen, 2].sum(), arr[seen, 3].sum()
         occ = rel + err
         out["err_share"] = float(err / occ) if occ > 0 else 0.0
         out["rel_share"] = float(rel / occ) if occ > 0 else 0.0
+        out["err_mean"] = float(err / (occ + empty)) if occ + empty > 0 else 0.0
+        out["observed_cells"] = int(seen.sum())
         out["observed_share"] = float(seen.sum() / len(tid))
     out["traversals"] = int(np.median(trav))
     return out
+
+
+def new_place_evidence(store: MapStore, region: str, new: BaseGeometry, old: BaseGeometry,
+                       others: BaseGeometry, area: BaseGeometry, cfg: PatchConfig) -> dict[str, Any]:
+    """The cell evidence where a replace would move an element to (or where an add puts a new crossing; `old`
+    empty): the cells of `new` (inside the group's `area`; a crossing whole) that neither its `old` geometry
+    nor the `others` pass through. New paint there is what PACE calls erroneous (a true line the prior lacks);
+    where the network's vector only sits off a real line, those cells read empty. Returns observed_cells and
+    err_mean (`element_evidence`), which vetting checks (`changedet.patches.vet`)."""
+    inside = new if isinstance(new, Polygon) else new.intersection(area)
+    ev = element_evidence(store, region, inside if not inside.is_empty else new, cfg,
+                          shapely.union_all([others, old]), cfg.new_place_margin_m)
+    return {"observed_cells": ev["observed_cells"], "err_mean": round(ev["err_mean"], 3)}
 
 
 def element_unseen(store: MapStore, region: str, element_id: str, tile_ids: list[int], length_m: float,
@@ -480,7 +501,9 @@ def diff_group(store: MapStore, region: str, tile_ids: list[int], cfg: PatchConf
                 copied[j] = ev
                 continue
         if moved > cfg.replace_tol_m:
-            ev = _fused_evidence(fs) | {"displacement_m": moved, "kind": "moved"}
+            others = shapely.union_all([q.geom for q in prior if q is not p])
+            ev = _fused_evidence(fs) | {"displacement_m": moved, "kind": "moved",
+                                        "new_place": new_place_evidence(store, region, new, p.geom, others, area, cfg)}
             ev["confidence"] = _op_confidence(ev["support"], ev["score"], cfg)
             ops.append(Op("replace", p.id, p.cls, geom=new, attrs=None, old_geom=p.geom, base_hash=hashes[p.id],
                           evidence=ev))
@@ -530,6 +553,10 @@ def diff_group(store: MapStore, region: str, tile_ids: list[int], cfg: PatchConf
         if isinstance(geom, LineString):
             geom, snapped = _snap_ends(geom, _end_points([p for p in keep_prior if p.cls == f.cls]), cfg.snap_tol_m)
         ev = _fused_evidence([f]) | {"snapped_ends": snapped}
+        if f.cls == PED_CROSSING:  # a new crossing is paint where the prior has nothing (a new line may lie on
+            #                        a prior one: a lane added outside a kerb puts its divider where the kerb was)
+            others = shapely.union_all([p.geom for p in keep_prior])
+            ev["new_place"] = new_place_evidence(store, region, geom, shapely.GeometryCollection(), others, area, cfg)
         ev["confidence"] = _op_confidence(f.support, f.score, cfg)
         ops.append(Op("add", f"@{k}", f.cls, geom=geom, attrs={}, evidence=ev))
         k += 1

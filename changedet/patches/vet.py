@@ -6,7 +6,11 @@ Per operation ("op rules": a failing op is DROPPED from the patch, with its reas
   * geometry      - valid, non-degenerate (validate_element), lines simple (no self-crossing);
   * length        - lines >= `min_length_m`, crossings >= `min_crossing_area_m2`;
   * reliable      - never retire or trim an element whose observed cells are mostly reliable
-                    (rel_share > `max_retire_rel_share`).
+                    (rel_share > `max_retire_rel_share`);
+  * new place     - a moved line or crossing, and a crossing added from the drives' vectors, need paint at
+                    the new place: >= `min_new_place_cells` of the cells only the new geometry passes through
+                    seen by enough traversals, with a mean P(erroneous) >= `min_new_place_err`
+                    (`changedet.patches.build.new_place_evidence`).
 Per patch ("review rules": the patch needs a person):
   * spread        - traversals disagree: an op's spread > `max_spread_m`;
   * continuity    - an end point of a new or moved line meets nothing: no prior element (other
@@ -38,6 +42,11 @@ class VetConfig:
     min_length_m: float = 2.0  # shortest new line: one dash of a dashed divider is ~3 m; shorter is noise
     min_crossing_area_m2: float = 4.0  # a crossing is >= ~2 m x 3 m; smaller outlines are fragments
     max_retire_rel_share: float = 0.5  # an element whose observed cells are mostly reliable is never retired
+    # a moved element's new place must read as paint the prior lacks. Training towns (Kotka, Krems, Monaco; 21
+    # true re-stripings, network frames): mean P(erroneous) there 0.22-0.48 over >= 28 cells; their unchanged
+    # lines offset 0.6-1.0 m (a network line sitting off a real one) read <= 0.11 (q99 0.03)
+    min_new_place_cells: int = 4  # = PatchConfig.retire_min_cells: 2 m of line
+    min_new_place_err: float = 0.15
     max_spread_m: float = 0.5  # traversals disagreeing by more need a person (patch error target 0.3 m)
     continuity_tol_m: float = 1.0  # end points this close to other map geometry are connected (= snap_tol_m)
     max_retire_share: float = 0.5  # retiring more than half a tile's elements needs manual approval
@@ -74,6 +83,7 @@ def op_reasons(op: Op, cfg: VetConfig) -> list[str]:
         s = int(ev.get("support", 0))
         if s < cfg.min_support:
             out.append(f"{_name(op)}: support {s} traversal(s) < {cfg.min_support}")
+        out += _new_place_reasons(op, cfg)
     if op.geom is not None:
         try:
             validate_element(MapElement(op.element_id, op.cls, op.geom))
@@ -88,6 +98,23 @@ def op_reasons(op: Op, cfg: VetConfig) -> list[str]:
         elif isinstance(op.geom, Polygon) and op.geom.area < cfg.min_crossing_area_m2:
             out.append(f"{_name(op)}: area {op.geom.area:.2f} m^2 < {cfg.min_crossing_area_m2} m^2")
     return out
+
+
+def _new_place_reasons(op: Op, cfg: VetConfig) -> list[str]:
+    """A move or a new crossing whose new place shows no paint: the drives' vectors sit off a line that did not
+    move, or copy one nearby. Ops without `new_place` evidence (made by hand, or before this rule) are not
+    judged by it."""
+    place = op.evidence.get("new_place")
+    if place is None:
+        return []
+    n, err = int(place["observed_cells"]), float(place["err_mean"])
+    if n < cfg.min_new_place_cells:
+        return [f"{_name(op)}: {n} cell(s) of its new place seen well < {cfg.min_new_place_cells}: "
+                "nothing there confirms it"]
+    if err < cfg.min_new_place_err:
+        return [f"{_name(op)}: its new place reads erroneous {err:.2f} < {cfg.min_new_place_err} over {n} cells: "
+                "no new paint there"]
+    return []
 
 
 def _continuity(store: MapStore, patch: Patch, ops: list[Op], cfg: VetConfig) -> list[str]:
