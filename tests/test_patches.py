@@ -211,6 +211,24 @@ def test_crossing_the_drives_still_draw_is_retired_when_its_cells_saw_no_paint(s
     assert all(op.kind != "retire" for op in ops_off)  # the rule off: a crossing the drives drew is kept
 
 
+def test_a_line_every_drive_still_draws_is_not_retired_on_its_cells_alone(store):
+    """d1's cells read 62 % erroneous, but the three drives that looked at it all drew it (their vectors found
+    it): no retire (d1 runs past the tile, so a retire is a trim). When the drives drew nothing there, the cells
+    and the vectors agree and it is trimmed."""
+    S.crosswalk_deleted(store)  # a deleted crossing flags the tile; c1 is retired either way
+    S.write_cells(store, S.D1.intersection(shapely.box(0, 0, 50, 50)), 3, rel=0.36, err=0.59)
+    S.write_element_views(store, "d1", {"log0": 0.0, "log1": 0.0, "log2": 0.0}, seen_m=50.0)
+
+    def removed(cfg):  # elements retired or trimmed; no fused line matches at match_tol_m 0 (as on AV2, where
+        #                fusion left the line unmatched), so every prior line is a retire candidate
+        ops, _ = diff_group(store, S.REGION, [S.TILE], cfg)
+        return sorted(o.element_id for o in ops if o.kind == "retire" or o.evidence.get("kind") == "trimmed")
+    assert removed(PatchConfig(match_tol_m=0.0)) == ["c1"]
+    assert removed(PatchConfig(match_tol_m=0.0, retire_line_min_unseen_share=None)) == ["c1", "d1"]
+    store.con.execute("UPDATE element_traversals SET missing_m = 50.0 WHERE element_id = 'd1'")
+    assert removed(PatchConfig(match_tol_m=0.0)) == ["c1", "d1"]
+
+
 def test_a_stub_with_two_erroneous_cells_is_not_retired(tmp_path):
     """A 1 m piece of divider (two own cells) that reads erroneous beside a deleted crosswalk: the crosswalk is
     retired, the stub is not (its two cells are no evidence: `retire_min_cells`)."""

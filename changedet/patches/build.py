@@ -81,6 +81,12 @@ class PatchConfig:
     retire_vec_missing_share: float = 0.8  # ... and "did not see it" when >= 80 % of that had no vector of its near
     retire_vec_max_seen_by: float = 0.25  # at most a quarter of the drives that looked may have seen it
     retire_by_vectors: bool = True  # off for sources whose vectors do not decide (`for_source`: PGMapNet's)
+    # a line (not a crossing) retired on its cells also needs the drives' vectors not to contradict: when >=
+    # retire_min_traversals drives looked at it, at least this share of them drew nothing there. On network
+    # frames the deleted dividers of the training towns read 0.31-0.52 erroneous, below retire_min_err_share, so
+    # the cells alone never retired a truly deleted line there; the line retires they did make (AV2 3bffdcff,
+    # 0.61-0.62) were of lines every drive that looked still drew. None: off
+    retire_line_min_unseen_share: float | None = 0.5
     # a crossing the drives' vectors still draw on the prior (an anchored query copying it) is retired when its
     # own cells say it is gone (`retire_min_*` above): PriorMaskMap's vectors keep a deleted crossing (drawn by
     # 8 of 9 and 10 of 10 drives on AV2 7fab2350) where PACE finds 70 % of its cells erroneous
@@ -255,6 +261,12 @@ def _cells_say_gone(ev: dict[str, Any], cfg: PatchConfig) -> bool:
 
 def _retire_by_vectors(vec: dict[str, Any], cfg: PatchConfig) -> bool:
     return vec["unseen"] >= cfg.retire_min_traversals and vec["unseen_share"] >= 1.0 - cfg.retire_vec_max_seen_by
+
+
+def _vectors_still_draw(vec: dict[str, Any] | None, cfg: PatchConfig) -> bool:
+    """Enough drives looked at an element (`element_unseen`) and too few of them drew nothing there."""
+    return (vec is not None and cfg.retire_line_min_unseen_share is not None
+            and vec["looked"] >= cfg.retire_min_traversals and vec["unseen_share"] < cfg.retire_line_min_unseen_share)
 
 
 def _tile_evidence(store: MapStore, region: str, tile_ids: list[int]) -> dict[str, dict[str, Any]]:
@@ -520,8 +532,8 @@ def diff_group(store: MapStore, region: str, tile_ids: list[int], cfg: PatchConf
             others = shapely.union_all([q.geom for q in prior if q is not p])
             ev = element_evidence(store, region, inside, cfg, others)
         outline = (lambda g: g.boundary.length if isinstance(g, Polygon) else g.length)
-        by_cells = _cells_say_gone(ev, cfg)
         vec = element_unseen(store, region, p.id, tile_ids, outline(inside), cfg) if cfg.retire_by_vectors else None
+        by_cells = _cells_say_gone(ev, cfg) and not (p.cls != PED_CROSSING and _vectors_still_draw(vec, cfg))
         if not (by_cells or (vec is not None and _retire_by_vectors(vec, cfg))):
             continue
         share = outline(inside) / max(outline(p.geom), 1e-9) if not inside.is_empty else 0.0
