@@ -287,6 +287,31 @@ def test_overlapping_pair_shows_the_same_streets(av2_dir, tmp_path, raw):
     assert len(ious) >= 4 and min(ious) > 0.95, ious
 
 
+def test_a_second_overlapping_log_adds_no_element_twice(av2_dir, results, tmp_path, capsys):
+    """`changedet import av2` of 3bffdcff into a region that holds 7fab2350: the elements both archives share
+    (identical to the centimetre, under other ids) are skipped and the user is told how many."""
+    from cli_run import run_cli
+
+    db = tmp_path / "map.duckdb"
+    code, out, _ = run_cli(["import", "av2", _archive(av2_dir, "7fab2350"), "--db", db, "--region", "pit"], capsys)
+    assert code == 0 and "skipped" not in out
+    code, out, err = run_cli(["import", "av2", _archive(av2_dir, "3bffdcff"), "--db", db, "--region", "pit",
+                              "--json"], capsys)
+    assert code == 0, err
+    info = json.loads(out)
+    assert 30 <= info["copies_skipped"] <= 100  # 54: 39 dividers, 10 boundaries, 5 crossings
+    store_mod = pytest.importorskip("mapstore.store")
+    with store_mod.MapStore.open(db, read_only=True) as store:
+        stored = store.elements("pit")
+    keys = [(e.cls, shapely.to_wkb(shapely.normalize(shapely.set_precision(e.geom, 0.01)))) for e in stored]
+    assert len(set(keys)) == len(keys)  # no element twice
+    n_logs = len(results["7fab2350"].elements) + len(results["3bffdcff"].elements)
+    assert len(stored) == n_logs - info["copies_skipped"]  # nothing else lost
+    # importing the same log again changes nothing (its elements are live under their own ids)
+    code, out, _ = run_cli(["import", "av2", _archive(av2_dir, "3bffdcff"), "--db", db, "--region", "pit"], capsys)
+    assert code == 0 and "identical content" in out
+
+
 def test_no_boundary_at_the_seams_between_drivable_areas(raw, results):
     """Adjacent drivable-area polygons share edges inside the road: those seams are not kerbs."""
     for log8, res in results.items():

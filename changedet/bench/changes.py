@@ -48,7 +48,7 @@ from changedet.patches.lifecycle import list_patches
 from changedet.synth.drives import DriveConfig
 from changedet.synth.mix import ChangeMix
 from changedet.synth.simulate import SimulateConfig, make_scenario, write_night, write_truth
-from mapstore.importers import ImportResult, reproject
+from mapstore.importers import ImportResult, drop_copies, reproject
 from mapstore.store import MapStore
 
 REGION = "bench"
@@ -146,6 +146,8 @@ def import_sources(store: MapStore, sources: Sequence[str], region: str = REGION
         existing = {r.name: r for r in store.regions()}.get(region)
         if existing is not None and existing != res.region:
             res = reproject(res, existing)
+        if existing is not None:  # overlapping maps (AV2 logs) repeat their shared elements under other ids
+            res, _ = drop_copies(res, store.elements(region))
         version = store.import_result(res, region=region)
     return version
 

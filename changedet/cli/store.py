@@ -86,7 +86,7 @@ def import_cmd(fmt: str = typer.Argument(..., metavar="FORMAT",
 
     from mapstore.crs import CRSError
     from mapstore.elements import CLASS_NAMES
-    from mapstore.importers import ImportFormatError, reproject
+    from mapstore.importers import ImportFormatError, drop_copies, reproject
     from mapstore.store import MapStore, StoreError
 
     if fmt not in IMPORT_FORMATS:
@@ -105,6 +105,9 @@ def import_cmd(fmt: str = typer.Argument(..., metavar="FORMAT",
             reprojected = existing is not None and existing != dataclasses.replace(result.region, name=region)
             if reprojected:
                 result = reproject(result, existing)
+            copies: dict[str, str] = {}
+            if existing is not None:  # an overlapping map repeats the elements it shares under other ids
+                result, copies = drop_copies(result, store.elements(region))
             with console.status(f"writing {len(result.elements)} elements to {db} ..."):
                 version = store.import_result(result, region=region)
             counts = {name: 0 for name in CLASS_NAMES}
@@ -117,14 +120,16 @@ def import_cmd(fmt: str = typer.Argument(..., metavar="FORMAT",
         fail(str(e))
     info = {"region": region, "format": fmt, "source": result.source, "version": version,
             "new_version": version != before, "reprojected": reprojected, "imported": counts,
-            "lanes": len(result.lanes), "sd_roads": len(result.sd_roads), "store": totals}
+            "copies_skipped": len(copies), "lanes": len(result.lanes), "sd_roads": len(result.sd_roads),
+            "store": totals}
     if as_json:
         echo_json(info)
         return
     what = ", ".join(f"{n} {c}" for c, n in counts.items())
     extra = "".join(f", {n} {k}" for k, n in (("lanes", len(result.lanes)), ("SD roads", len(result.sd_roads))) if n)
     state = f"version {version}" if version != before else f"unchanged at version {version} (identical content)"
-    typer.echo(f"{region}: imported {what}{extra} from {result.source or path}; {state}")
+    skipped = f"; skipped {len(copies)} elements already in the region under other ids" if copies else ""
+    typer.echo(f"{region}: imported {what}{extra} from {result.source or path}{skipped}; {state}")
 
 
 @app.command("export")

@@ -110,4 +110,40 @@ def reproject(result: ImportResult, region: Region) -> ImportResult:
     )
 
 
-__all__ = ["ImportFormatError", "ImportResult", "check_near_region", "region_anchor", "reproject"]
+# Two maps of the same place from one survey repeat its elements to the centimetre under other ids: AV2 log
+# archives that overlap (the same lane boundary in two logs' archives) store coordinates in centimetres.
+COPY_DECIMALS = 2
+
+
+def _copy_key(el: MapElement, decimals: int) -> tuple[int, bytes]:
+    """(class, geometry rounded to `decimals` and put in canonical order: lines in either direction, rings
+    from any start vertex)."""
+    g = shapely.normalize(shapely.set_precision(el.geom, 10.0 ** -decimals))
+    return el.cls, shapely.to_wkb(g)
+
+
+def drop_copies(result: ImportResult, live: list[MapElement], decimals: int = COPY_DECIMALS
+                ) -> tuple[ImportResult, dict[str, str]]:
+    """The import without its elements that repeat a live element of the region under another id (same class,
+    same geometry to 10^-decimals m), and {dropped id: the live id it repeats}.
+
+    Importing a second, overlapping AV2 log into a region would otherwise put every element the two logs share
+    into the map twice (54 of 283 elements for AV2 7fab2350 + 3bffdcff). An element with a live namesake is
+    kept: the store compares it with its own past (`MapStore.import_result`). Lanes and SD roads are kept as
+    they are (lane successors name lane ids)."""
+    if not live or not result.elements:
+        return result, {}
+    by_key = {_copy_key(el, decimals): el.id for el in live}
+    live_ids = {el.id for el in live}
+    kept, dropped = [], {}
+    for el in result.elements:
+        twin = None if el.id in live_ids else by_key.get(_copy_key(el, decimals))
+        if twin is None:
+            kept.append(el)
+        else:
+            dropped[el.id] = twin
+    return replace(result, elements=kept), dropped
+
+
+__all__ = ["COPY_DECIMALS", "ImportFormatError", "ImportResult", "check_near_region", "drop_copies", "region_anchor",
+           "reproject"]
