@@ -57,6 +57,7 @@ from changedet.patches.cell_crossings import CellCrossingConfig, painted_crossin
 from changedet.patches.fuse import FuseConfig, FusedElement, ObservedVector, clip_to_area, fuse
 from changedet.patches.lifecycle import save_patch, supersede
 from changedet.patches.model import PATCH_STATUSES, PENDING, Patch, patch_confidence  # noqa: F401  (Patch is built here)
+from changedet.patches.refine import PaintCells, RefineConfig, refine_to_paint
 from mapstore import tiles
 from mapstore.elements import PED_CROSSING, MapElement
 from mapstore.store import MapStore
@@ -99,6 +100,8 @@ class PatchConfig:
     exclusive_margin_m: float = 0.75  # an element's cells this near another prior element are not its own
     #                                   evidence: a 0.5 m cell's centre is <= 0.35 m from a line in it, plus
     #                                   one 0.3 m BEV pixel of line width
+    # a moved line is slid onto the new paint the pooled cells see (changedet.patches.refine); None = off
+    refine: RefineConfig | None = field(default_factory=RefineConfig)
     new_place_margin_m: float = 0.45  # a moved line's own cells at its new place: farther than this from its old
     #                                   place and the other prior elements, i.e. cells they do not pass through
     #                                   (a 0.5 m cell's centre is <= 0.35 m from a line in it) plus 0.1 m
@@ -496,6 +499,7 @@ def diff_group(store: MapStore, region: str, tile_ids: list[int], cfg: PatchConf
         by_prior.setdefault(j, []).append(i)
     hashes = {p.id: store.element_hash(p) for p in prior}
     # replace: matched, moved
+    paint: PaintCells | None = None  # the group's pooled cells, loaded for the first line replace
     copied: dict[int, dict[str, Any]] = {}  # crossings the drives drew where the prior has them, but whose cells
     #                                        saw no paint -> their cell evidence (reused by the retire below)
     for j, fis in sorted(by_prior.items()):
@@ -514,8 +518,16 @@ def diff_group(store: MapStore, region: str, tile_ids: list[int], cfg: PatchConf
                 continue
         if moved > cfg.replace_tol_m:
             others = shapely.union_all([q.geom for q in prior if q is not p])
+            refined = None
+            if cfg.refine is not None and isinstance(new, LineString):
+                if paint is None:
+                    paint = PaintCells.load(store, region, tile_ids, cfg.refine)
+                new, refined = refine_to_paint(new, p.geom, others, area, paint, cfg.refine)
+                moved = group_displacement(new, p.geom, area, cfg.point_spacing_m)
             ev = _fused_evidence(fs) | {"displacement_m": moved, "kind": "moved",
                                         "new_place": new_place_evidence(store, region, new, p.geom, others, area, cfg)}
+            if refined is not None:
+                ev["refined"] = refined
             ev["confidence"] = _op_confidence(ev["support"], ev["score"], cfg)
             ops.append(Op("replace", p.id, p.cls, geom=new, attrs=None, old_geom=p.geom, base_hash=hashes[p.id],
                           evidence=ev))
