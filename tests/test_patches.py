@@ -140,6 +140,27 @@ def test_a_line_the_drives_moved_part_of_the_way_is_put_on_the_new_paint(store):
     assert op.evidence["refined"]["refined_share"] > 0.3 and op.evidence["displacement_m"] > 1.2
 
 
+def test_a_refinement_that_would_fold_the_line_keeps_the_fused_one():
+    """A sharp corner with paint 1.2 m inside it: sliding each point along its normal onto that paint folds the
+    line over itself at the corner (it would fail vetting), so the fused line is kept. Paint outside the corner
+    is taken."""
+    from changedet.patches.refine import PaintCells, RefineConfig, refine_to_paint
+
+    corner = LineString([(5, 10), (25, 30), (45, 10)])
+    far_away = LineString([(0, 48), (1, 48)])  # the old line, out of the way
+
+    def refined(offset_m):
+        tid, cell = tiles.cell_of(*shapely.get_coordinates(shapely.offset_curve(corner, offset_m).segmentize(0.25)).T)
+        grid = np.full(tiles.CELLS_IN_TILE, np.nan)
+        grid[cell[tid == S.TILE]] = 0.5
+        return refine_to_paint(corner, far_away, shapely.GeometryCollection(), shapely.box(0, 0, 50, 50),
+                               PaintCells({S.TILE: grid}), RefineConfig())
+    line, info = refined(-1.2)  # inside the corner
+    assert line.equals(corner) and info["refined_share"] == 0.0
+    line, info = refined(1.2)  # outside
+    assert line.is_simple and info["refined_share"] == 1.0 and info["refined_median_m"] == pytest.approx(1.0)
+
+
 def test_unchanged_road_gets_nothing(store):
     for i in range(3):
         S.add_traversal(store, f"log{i}", S.road_world(), seed=30 + i)

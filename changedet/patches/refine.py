@@ -139,6 +139,9 @@ def refine_to_paint(new: LineString, old: BaseGeometry, others: BaseGeometry, ar
     keep = ~shapely.contains_xy(area, verts[:, 0], verts[:, 1])
     at = np.concatenate([shapely.line_locate_point(new, shapely.points(verts[keep])), s[inside]])
     xy = np.concatenate([verts[keep], refined])[np.argsort(at, kind="stable")]
+    line = LineString(xy)
+    if new.is_simple and not line.is_simple:  # a shift at a sharp bend folds the line: keep the fused one
+        return new, {"refined_share": 0.0, "refined_median_m": 0.0}
     moved = inside & (np.abs(full) > 0)
-    return LineString(xy), {"refined_share": round(float(moved.sum() / inside.sum()), 3),
-                            "refined_median_m": round(float(np.median(np.abs(full[moved]))), 3)}
+    return line, {"refined_share": round(float(moved.sum() / inside.sum()), 3),
+                  "refined_median_m": round(float(np.median(np.abs(full[moved]))), 3)}
