@@ -109,11 +109,11 @@ def _new_place_reasons(op: Op, cfg: VetConfig) -> list[str]:
         return []
     n, err = int(place["observed_cells"]), float(place["err_mean"])
     if n < cfg.min_new_place_cells:
-        return [f"{_name(op)}: {n} cell(s) of its new place seen well < {cfg.min_new_place_cells}: "
-                "nothing there confirms it"]
+        return [(f"{_name(op)}: {n} cell(s) of its new place seen well < {cfg.min_new_place_cells}: "
+                 "nothing there confirms it")]
     if err < cfg.min_new_place_err:
-        return [f"{_name(op)}: its new place reads erroneous {err:.2f} < {cfg.min_new_place_err} over {n} cells: "
-                "no new paint there"]
+        return [(f"{_name(op)}: its new place reads erroneous {err:.2f} < {cfg.min_new_place_err} over {n} cells: "
+                 "no new paint there")]
     return []
 
 
