@@ -161,6 +161,24 @@ def test_a_refinement_that_would_fold_the_line_keeps_the_fused_one():
     assert line.is_simple and info["refined_share"] == 1.0 and info["refined_median_m"] == pytest.approx(1.0)
 
 
+def test_a_fused_piece_that_hooks_back_is_spliced_into_a_simple_line():
+    """Fused pieces end with hooks (a few points going back along the line) and jitter of a few cm; spliced as
+    they are, the replace would cross itself and vetting would drop it (3 true re-stripings on Kotka, Lanelet2).
+    The spliced line goes forward only and stays within 0.2 m of the piece."""
+    from changedet.patches.build import _splice
+
+    prior = LineString([(0, 0), (100, 0)])
+    x = np.linspace(20, 40, 41)
+    hooked = LineString(list(zip(x, np.full_like(x, 1.0))) + [(39.0, 1.1), (38.6, 1.0), (40.6, 0.9), (41, 0.8)])
+    assert not LineString(list(hooked.coords) + [(41, 0), (100, 0)]).is_simple  # the hook, naively spliced
+    line = _splice(prior, [hooked])
+    assert line.is_simple and line.coords[0] == (0.0, 0.0) and line.coords[-1] == (100.0, 0.0)
+    mid = shapely.get_coordinates(line.intersection(shapely.box(21, -5, 39, 5)))
+    assert np.allclose(mid[:, 1], 1.0, atol=0.2)
+    zig = LineString([(20, 1.0), (30, 1.0), (30.05, 1.2), (29.98, 1.05), (30.1, 0.95), (40, 1.0)])  # cm jitter
+    assert not zig.is_simple and _splice(prior, [zig]).is_simple
+
+
 def test_unchanged_road_gets_nothing(store):
     for i in range(3):
         S.add_traversal(store, f"log{i}", S.road_world(), seed=30 + i)

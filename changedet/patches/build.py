@@ -332,6 +332,10 @@ def group_displacement(new: BaseGeometry, old: BaseGeometry, area: BaseGeometry,
     return displacement(a if a.length > 0 else new, b if b.length > 0 else old, spacing)
 
 
+SPLICE_BACKTRACK_M = 0.05  # along-line jitter of a spliced line's points that is not a hook (5 cm)
+SPLICE_SIMPLIFY_M = (0.05, 0.1, 0.2)  # tolerances tried, in turn, on a spliced line that still crosses itself
+
+
 def _splice(prior: LineString, pieces: list[LineString]) -> LineString:
     """The prior line with the stretches covered by `pieces` replaced by them (pieces oriented along it)."""
     spans = []
@@ -354,7 +358,19 @@ def _splice(prior: LineString, pieces: list[LineString]) -> LineString:
         coords += list(substring(prior, at, prior.length).coords)
     pts = np.array([c[:2] for c in coords], dtype=np.float64)
     keep = np.concatenate([[True], np.linalg.norm(np.diff(pts, axis=0), axis=1) > 1e-9])
-    return LineString(pts[keep])
+    pts = pts[keep]
+    if not prior.is_ring and len(pts) > 2:
+        # a fused piece that hooks back at its end (or where it meets the next piece) would make the line cross
+        # itself; along an open prior line a moved line only goes forward, so points behind the way so far go
+        s = shapely.line_locate_point(prior, shapely.points(pts))  # (P,) arc length along the prior
+        ahead = s >= np.maximum.accumulate(s) - SPLICE_BACKTRACK_M
+        pts = pts[ahead] if ahead.sum() >= 2 else pts
+    line = LineString(pts)
+    for tol in SPLICE_SIMPLIFY_M:  # jitter of a few cm that still crosses itself: the least simplification that
+        if line.is_simple:         # removes it, within the patch-error target
+            break
+        line = line.simplify(tol, preserve_topology=False)
+    return line
 
 
 def _snap_ends(line: LineString, prior_ends: np.ndarray, tol: float) -> tuple[LineString, int]:
