@@ -333,11 +333,16 @@ def group_displacement(new: BaseGeometry, old: BaseGeometry, area: BaseGeometry,
 
 
 SPLICE_BACKTRACK_M = 0.05  # along-line jitter of a spliced line's points that is not a hook (5 cm)
-SPLICE_SIMPLIFY_M = (0.05, 0.1, 0.2)  # tolerances tried, in turn, on a spliced line that still crosses itself
+SPLICE_SIMPLIFY_M = (0.05, 0.1, 0.2)  # tolerances tried, in turn, on fused pieces whose line still crosses itself
 
 
 def _splice(prior: LineString, pieces: list[LineString]) -> LineString:
-    """The prior line with the stretches covered by `pieces` replaced by them (pieces oriented along it)."""
+    """The prior line with the stretches covered by `pieces` replaced by them (pieces oriented along it).
+
+    Along an open prior line the result only goes forward: points of a piece that hooks back (at its end, or
+    where it meets the next piece) are dropped. Pieces whose jitter of a few cm still makes the line cross itself
+    are simplified by the least of `SPLICE_SIMPLIFY_M` that makes it simple; the prior's own stretches never
+    are (they lie in tiles nobody changed)."""
     spans = []
     for f in pieces:
         s0, s1 = prior.project(Point(f.coords[0])), prior.project(Point(f.coords[-1]))
@@ -345,6 +350,16 @@ def _splice(prior: LineString, pieces: list[LineString]) -> LineString:
             f, s0, s1 = LineString(f.coords[::-1]), s1, s0
         spans.append((s0, s1, f))
     spans.sort(key=lambda t: t[0])
+    line = _spliced(prior, spans, 0.0)
+    for tol in SPLICE_SIMPLIFY_M:
+        if line.is_simple:
+            break
+        line = _spliced(prior, spans, tol)
+    return line
+
+
+def _spliced(prior: LineString, spans: list[tuple[float, float, LineString]], simplify_m: float) -> LineString:
+    """`_splice` with its pieces (s0, s1, piece; sorted by s0) simplified by `simplify_m` (0: as they are)."""
     coords: list[tuple] = []
     at = 0.0
     for s0, s1, f in spans:
@@ -352,7 +367,8 @@ def _splice(prior: LineString, pieces: list[LineString]) -> LineString:
             continue
         if s0 > at:
             coords += list(substring(prior, at, s0).coords) if s0 - at > 0 else []
-        coords += [tuple(c[:2]) for c in f.coords]
+        g = f.simplify(simplify_m, preserve_topology=False) if simplify_m > 0 else f
+        coords += [tuple(c[:2]) for c in g.coords]
         at = s1
     if at < prior.length:
         coords += list(substring(prior, at, prior.length).coords)
@@ -360,17 +376,10 @@ def _splice(prior: LineString, pieces: list[LineString]) -> LineString:
     keep = np.concatenate([[True], np.linalg.norm(np.diff(pts, axis=0), axis=1) > 1e-9])
     pts = pts[keep]
     if not prior.is_ring and len(pts) > 2:
-        # a fused piece that hooks back at its end (or where it meets the next piece) would make the line cross
-        # itself; along an open prior line a moved line only goes forward, so points behind the way so far go
         s = shapely.line_locate_point(prior, shapely.points(pts))  # (P,) arc length along the prior
-        ahead = s >= np.maximum.accumulate(s) - SPLICE_BACKTRACK_M
+        ahead = s >= np.maximum.accumulate(s) - SPLICE_BACKTRACK_M  # points behind the way so far: a hook
         pts = pts[ahead] if ahead.sum() >= 2 else pts
-    line = LineString(pts)
-    for tol in SPLICE_SIMPLIFY_M:  # jitter of a few cm that still crosses itself: the least simplification that
-        if line.is_simple:         # removes it, within the patch-error target
-            break
-        line = line.simplify(tol, preserve_topology=False)
-    return line
+    return LineString(pts)
 
 
 def _snap_ends(line: LineString, prior_ends: np.ndarray, tol: float) -> tuple[LineString, int]:
