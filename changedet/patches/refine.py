@@ -4,9 +4,10 @@ The drives' fused line of a re-striped divider often follows the new paint only 
 network's points near the ego vehicle move to the new line, those farther out stay near the prior's), so
 the spliced replace lands between the old and the new line. PACE marks the new paint erroneous (a true
 line the prior lacks) in the cells it covers. `refine_to_paint` slides each point of the fused line along
-its normal to the strongest such cell within `search_m`, counting only cells that neither the old line nor
-another prior element pass through (the old line's cells read erroneous too: paint gone). The offsets are
-smoothed along the line, and a stretch with too little evidence keeps the fused geometry.
+its normal to the strongest such cell within `search_m` (of offsets as strong, the smallest; a point within
+one cell of paint stays), counting only cells that neither the old line nor another prior element pass
+through (the old line's cells read erroneous too: paint gone). The offsets are smoothed along the line; a
+stretch with too little evidence, and a refinement that would fold the line, keep the fused geometry.
 
 In: the replace's new line (region metres), its old line, the other prior elements, the group's area and
 the group's pooled cells (`PaintCells.load`). Out: the refined line and how much of it moved.
