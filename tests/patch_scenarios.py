@@ -127,23 +127,31 @@ def lane_added(store: MapStore, n_logs: int = 3) -> None:
     set_tile(store, support=n_logs)
 
 
-def shifted_d1() -> LineString:
-    """d1 re-striped: moved 1 m to the left between x = 15 and 35, with 10 m tapers."""
+def shifted_d1(by: float = 1.0) -> LineString:
+    """d1 re-striped: moved `by` metres to the left between x = 15 and 35, with 10 m tapers."""
     x = np.linspace(-50, 150, 401)
     ramp = np.clip(np.minimum((x - 5) / 10, (45 - x) / 10), 0, 1)
-    return LineString(np.column_stack([x, 17 + ramp]))
+    return LineString(np.column_stack([x, 17 + by * ramp]))
+
+
+def d1_drawn(store: MapStore, drawn, paint, paint_err: float, d1_rel: float, d1_err: float, seed: int,
+             n_logs: int = 3) -> None:
+    """The drives draw d1 as `drawn` beside the unchanged road and crossing; PACE's cells read `paint_err`
+    erroneous along `paint` (where paint is that the prior lacks) and d1_rel / d1_err on d1's old cells; the
+    tile is `changed`."""
+    for i in range(n_logs):
+        add_traversal(store, f"log{i}", [(2, B1), (2, B2), (0, drawn), (1, C1)], seed=seed + i,
+                      when=NOW - timedelta(hours=i))
+    box = shapely.box(0, 0, 50, 50)
+    write_cells(store, paint.intersection(box), n_logs, rel=0.05, err=paint_err)
+    write_cells(store, D1.intersection(box), n_logs, rel=d1_rel, err=d1_err)
+    set_tile(store, support=n_logs)
 
 
 def divider_moved(store: MapStore, n_logs: int = 3, new_paint_err: float = 0.4) -> None:
     """d1 re-striped (`shifted_d1`): the traversals draw it there, its old cells read half erroneous, and the
     new paint reads `new_paint_err` erroneous (a true line the prior lacks)."""
-    for i in range(n_logs):
-        add_traversal(store, f"log{i}", [(2, B1), (2, B2), (0, shifted_d1()), (1, C1)], seed=20 + i,
-                      when=NOW - timedelta(hours=i))
-    box = shapely.box(0, 0, 50, 50)
-    write_cells(store, shifted_d1().intersection(box), n_logs, rel=0.05, err=new_paint_err)
-    write_cells(store, D1.intersection(box), n_logs, rel=0.4, err=0.5)
-    set_tile(store, support=n_logs)
+    d1_drawn(store, shifted_d1(), shifted_d1(), new_paint_err, 0.4, 0.5, seed=20, n_logs=n_logs)
 
 
 def write_element_views(store: MapStore, element_id: str, logs: dict[str, float], seen_m: float,

@@ -112,23 +112,12 @@ def test_a_move_records_what_the_cells_say_at_its_new_place(store):
     assert place["observed_cells"] >= 20 and place["err_mean"] == pytest.approx(0.4, abs=0.01)
 
 
-def _d1_shifted(by: float) -> LineString:
-    """d1 moved `by` metres to the left between x = 15 and 35, with 10 m tapers (as `S.shifted_d1`)."""
-    x = np.linspace(-50, 150, 401)
-    return LineString(np.column_stack([x, 17 + by * np.clip(np.minimum((x - 5) / 10, (45 - x) / 10), 0, 1)]))
-
-
 def test_a_line_the_drives_moved_part_of_the_way_is_put_on_the_new_paint(store):
     """The fused line moved 0.7 m where the paint moved 1.5 m (the network's lines follow new paint only part of
     the way); PACE's cells read the new paint erroneous. The replace lands on the paint; without the
     refinement it stays between."""
-    truth, drawn = _d1_shifted(1.5), _d1_shifted(0.7)
-    for i in range(3):
-        S.add_traversal(store, f"log{i}", [(2, S.B1), (2, S.B2), (0, drawn), (1, S.C1)], seed=60 + i)
-    box = shapely.box(0, 0, 50, 50)
-    S.write_cells(store, truth.intersection(box), 3, rel=0.05, err=0.4)
-    S.write_cells(store, S.D1.intersection(box), 3, rel=0.4, err=0.5)
-    S.set_tile(store)
+    truth = S.shifted_d1(1.5)
+    S.d1_drawn(store, S.shifted_d1(0.7), truth, paint_err=0.4, d1_rel=0.4, d1_err=0.5, seed=60)
 
     def error(cfg):  # (metres from the true line on the full-effect stretch, the op)
         (op,) = diff_group(store, S.REGION, [S.TILE], cfg)[0]

@@ -113,19 +113,14 @@ def test_a_network_line_sitting_off_an_unchanged_line_moves_nothing(store):
     # the drives draw d1 0.6 m off where it is; the tile is flagged for another reason; PACE sees no paint at
     # the drawn place (its cells read empty) and its old cells stay mostly reliable
     off = shapely.offset_curve(S.D1, 0.6)
-    for i in range(3):
-        S.add_traversal(store, f"log{i}", [(2, S.B1), (2, S.B2), (0, off), (1, S.C1)], seed=40 + i)
-    box = shapely.box(0, 0, 50, 50)
-    S.write_cells(store, off.intersection(box), 3, rel=0.02, err=0.03)
-    S.write_cells(store, S.D1.intersection(box), 3, rel=0.8, err=0.1)
-    S.set_tile(store)
+    S.d1_drawn(store, off, off, paint_err=0.03, d1_rel=0.8, d1_err=0.1, seed=40)
     (p,) = build_patches(store, S.REGION)
     assert [(op.kind, op.element_id) for op in p.ops] == [("replace", "d1")]  # the builder proposes the move
     (v,) = vet_candidates(store, S.REGION)
     assert v.status == "rejected"
     assert any("d1: its new place reads erroneous 0.03 < 0.15" in r for r in v.reasons)
     # a move whose new place nobody saw well is not confirmed either
-    S.write_cells(store, off.intersection(box), 2, rel=0.02, err=0.9)
+    S.write_cells(store, off.intersection(shapely.box(0, 0, 50, 50)), 2, rel=0.02, err=0.9)
     ops, _ = diff_group(store, S.REGION, [S.TILE])
     assert any("cell(s) of its new place seen well < 4" in r for r in vet(store, patch_of(*ops)).reasons)
 

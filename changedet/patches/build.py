@@ -266,6 +266,11 @@ def _retire_by_vectors(vec: dict[str, Any], cfg: PatchConfig) -> bool:
     return vec["unseen"] >= cfg.retire_min_traversals and vec["unseen_share"] >= 1.0 - cfg.retire_vec_max_seen_by
 
 
+def _others_than(prior: list[MapElement], p: MapElement) -> BaseGeometry:
+    """Every prior element of the group but `p`, as one geometry (the `others` of `element_evidence`)."""
+    return shapely.union_all([q.geom for q in prior if q is not p])
+
+
 def _vectors_still_draw(vec: dict[str, Any] | None, cfg: PatchConfig) -> bool:
     """Enough drives looked at an element (`element_unseen`) and too few of them drew nothing there."""
     return (vec is not None and cfg.retire_line_min_unseen_share is not None
@@ -536,13 +541,12 @@ def diff_group(store: MapStore, region: str, tile_ids: list[int], cfg: PatchConf
             new = _splice(p.geom, [f.geom for f in fs])
         moved = group_displacement(new, p.geom, area, cfg.point_spacing_m)
         if p.cls == PED_CROSSING and cfg.retire_copied_crossings and _iou(new, p.geom) >= cfg.copy_iou_min:
-            others = shapely.union_all([q.geom for q in prior if q is not p])
-            ev = element_evidence(store, region, p.geom.intersection(area), cfg, others)
+            ev = element_evidence(store, region, p.geom.intersection(area), cfg, _others_than(prior, p))
             if _cells_say_gone(ev, cfg):
                 copied[j] = ev
                 continue
         if moved > cfg.replace_tol_m:
-            others = shapely.union_all([q.geom for q in prior if q is not p])
+            others = _others_than(prior, p)
             refined = None
             if cfg.refine is not None and isinstance(new, LineString):
                 if paint is None:
@@ -566,7 +570,7 @@ def diff_group(store: MapStore, region: str, tile_ids: list[int], cfg: PatchConf
         if j in copied:
             ev = copied[j]
         else:
-            others = shapely.union_all([q.geom for q in prior if q is not p])
+            others = _others_than(prior, p)
             ev = element_evidence(store, region, inside, cfg, others)
         outline = (lambda g: g.boundary.length if isinstance(g, Polygon) else g.length)
         vec = element_unseen(store, region, p.id, tile_ids, outline(inside), cfg) if cfg.retire_by_vectors else None

@@ -81,11 +81,12 @@ def _normals(pts: np.ndarray) -> np.ndarray:
     return np.column_stack([-d[:, 1], d[:, 0]])
 
 
-def _running_median(s: np.ndarray, v: np.ndarray, ok: np.ndarray, window: float, min_share: float) -> np.ndarray:
-    """Per point: median of v over the points with ok within window/2 of arc length s; NaN where fewer than
-    min_share of the points in the window are ok."""
+def _running_median(s: np.ndarray, v: np.ndarray, ok: np.ndarray, where: np.ndarray, window: float,
+                    min_share: float) -> np.ndarray:
+    """Per point of `where`: median of v over the points with ok within window/2 of arc length s; NaN where
+    fewer than min_share of the points in the window are ok, and off `where`."""
     out = np.full(len(s), np.nan)
-    for i in range(len(s)):
+    for i in np.flatnonzero(where):
         w = np.abs(s - s[i]) <= window / 2
         if ok[w].sum() >= min_share * w.sum():
             out[i] = np.median(v[w & ok])
@@ -107,15 +108,14 @@ def refine_to_paint(new: LineString, old: BaseGeometry, others: BaseGeometry, ar
         return new, {"refined_share": 0.0, "refined_median_m": 0.0}
     offsets = np.arange(-cfg.search_m, cfg.search_m + cfg.step_m / 2, cfg.step_m)  # (K,)
     nrm = _normals(pts)
-    cand = pts[:, None, :] + offsets[None, :, None] * nrm[:, None, :]  # (P, K, 2)
-    flat = cand.reshape(-1, 2)
+    flat = (pts[inside, None, :] + offsets[None, :, None] * nrm[inside, None, :]).reshape(-1, 2)  # (Q * K, 2)
     # a cell counts when its centre is farther than exclude_m from the old line and the other prior elements
     cx, cy = tiles.cell_center(*tiles.cell_of(flat[:, 0], flat[:, 1]))
     excl = shapely.union_all([old, others])
     far = (shapely.distance(shapely.points(np.column_stack([cx, cy])), excl) > cfg.exclude_m
            if not excl.is_empty else np.ones(len(flat), bool))
-    err = np.where(far, cells.at(flat), np.nan).reshape(len(pts), len(offsets))  # (P, K)
-    err[~inside] = np.nan
+    err = np.full((len(pts), len(offsets)), np.nan)  # (P, K): NaN outside the area
+    err[inside] = np.where(far, cells.at(flat), np.nan).reshape(-1, len(offsets))
     peak = np.where(np.isfinite(err).any(axis=1), np.nanmax(np.where(np.isfinite(err), err, -1.0), axis=1), 0.0)
     # of the offsets as strong as the peak (cells are 2 offsets wide), the one nearest the fused line
     near_peak = np.isfinite(err) & (err >= peak[:, None] - cfg.tie_err)
@@ -123,8 +123,7 @@ def refine_to_paint(new: LineString, old: BaseGeometry, others: BaseGeometry, ar
     # a point already within one cell of paint stays: the cells cannot place a line more finely than that
     found = inside & (peak >= cfg.min_err)
     offset = np.where(np.abs(offsets[best]) >= cfg.min_move_m, offsets[best], 0.0)  # (P,)
-    shift = _running_median(s, offset, found, cfg.window_m, cfg.min_support_share)  # (P,) NaN: no evidence
-    shift[~inside] = np.nan
+    shift = _running_median(s, offset, found, inside, cfg.window_m, cfg.min_support_share)  # (P,) NaN: no evidence
     ok = np.isfinite(shift)
     if not (ok & (shift != 0)).any():
         return new, {"refined_share": 0.0, "refined_median_m": 0.0}
