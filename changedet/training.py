@@ -37,6 +37,7 @@ from changedet.frames.model_zoo import (
 from changedet.paths import project_data_dir
 from changedet.synth.dataset import DatasetConfig, NightlyPriorMix, build_split, validation_maps
 from changedet.synth.pg_inputs import PGInputConfig, build_pg_split
+from changedet.synth.style import StyleConfig
 from models.losses import pace_stage_losses
 from models.priormaskmap import PACEStage
 from models.train import TrainConfig, config_to_dict, plot_losses, read_checkpoint, save_weights, train
@@ -83,7 +84,9 @@ RECIPES: dict[str, Recipe] = {
     # re-stripings on held-out frames and none of a scenario's, where the prior is a clean old map)
     "nightly": Recipe("nightly", DatasetConfig(prior_mix="nightly", train_worlds=NIGHTLY_WORLDS,
                                                train_world_weights=NIGHTLY_WORLD_WEIGHTS,
-                                               nightly=NightlyPriorMix(world_side=1.0)), 1, 1, 4.0,
+                                               nightly=NightlyPriorMix(world_side=1.0),
+                                               # lines close together, as real maps draw them
+                                               train_style=StyleConfig()), 1, 1, 4.0,
                       # PGMapNet: the first night (no memory) in 40 % of the samples, and a memory with the
                       # errors of the store's fused predictions (part-seen lines, lines drawn a lane off); 30 %
                       # of the SD layers unshifted (a well-aligned OSM layer: SD anchors worth keeping)

@@ -35,6 +35,7 @@ from changedet.synth.drives import DriveConfig, plan_traversals
 from changedet.synth.procedural import ProceduralConfig, procedural_world
 from changedet.synth.sd_anchors import ANCHOR_KEYS
 from changedet.synth.segments import SegmentConfig, segment_world
+from changedet.synth.style import StyleConfig, style_world
 from changedet.synth.sensor import SensorConfig, dashed_flags, render_frame
 from changedet.synth.world import World
 from mapstore.window import WindowIndex
@@ -105,6 +106,8 @@ class DatasetConfig:
     procedural_variants: tuple[tuple[int, int, float], ...] = ((2, 2, 3.5), (1, 1, 3.25), (3, 2, 3.6), (1, 2, 3.0))
     # ours: the training worlds' lines cut into HD-map-length pieces (changedet.synth.segments); None: as generated
     train_segments: SegmentConfig | None = SegmentConfig()
+    # ours: companion lines drawn beside the training worlds' lines (changedet.synth.style); None: none
+    train_style: StyleConfig | None = None
     # training priors: "paper" (a topology bias on every frame, ratio bias_ratio) or "nightly" (NightlyPriorMix)
     prior_mix: str = "paper"
     nightly: NightlyPriorMix = NightlyPriorMix()
@@ -374,20 +377,24 @@ def cache_dir() -> Path:
 
 def cached_frames(source: str | Path, n_frames: int, seed: int, cfg: DatasetConfig = DatasetConfig(),
                   world: World | None = None, progress: bool = False, grid: BEVGrid = DEFAULT_GRID,
-                  segments: SegmentConfig | None = None) -> BaseFrames:
+                  segments: SegmentConfig | None = None, style: StyleConfig | None = None) -> BaseFrames:
     """n_frames base frames of one world, generated in seeded shards and cached (resumable).
 
     grid: the BEV grid (and so the perception range) of the frames; a non-default grid (PGMapNet's
     100 m x 50 m range) is part of the cache key, the default one is not (older shards stay valid).
-    segments: cut the world's lines into pieces first (the training worlds; part of the cache key)."""
+    segments: cut the world's lines into pieces first (the training worlds; part of the cache key);
+    style: then draw companion lines beside them (changedet.synth.style; part of the cache key)."""
     cfg_key = asdict(cfg)
-    cfg_key.pop("train_segments")  # only `segments` below changes what this world's frames hold
+    cfg_key.pop("train_segments")  # only `segments` and `style` below change what this world's frames hold
+    cfg_key.pop("train_style")
     for name in PRIOR_ONLY_FIELDS:  # priors are made at batch time: base frames do not depend on them
         cfg_key.pop(name)
     parts_key = {"v": CACHE_VERSION, "src": str(source), "seed": seed, "cfg": cfg_key,
                  "sensor": asdict(SensorConfig())}
     if segments is not None:
         parts_key["segments"] = asdict(segments)
+    if style is not None:
+        parts_key["style"] = asdict(style)
     if grid != DEFAULT_GRID:
         parts_key["grid"] = asdict(grid)
     key = _cache_key(parts_key)
@@ -403,6 +410,7 @@ def cached_frames(source: str | Path, n_frames: int, seed: int, cfg: DatasetConf
             if not world_ready:  # load and cut the world once, and only when a shard must be generated
                 world = load_world(source) if world is None else world
                 world = segment_world(world, segments) if segments is not None else world
+                world = style_world(world, style) if style is not None else world
                 world_ready = True
             rng = np.random.default_rng([seed, s])
             generate_frames(world, n, rng, cfg, grid=grid).to_npz(path)
@@ -431,9 +439,10 @@ def build_split(split: str, n_frames: int, seed: int, bias: str = "train", cfg: 
                 for k, m in enumerate(_split_counts(n, np.ones(len(worlds)))):
                     if m:
                         parts.append(cached_frames(f"procedural:{k}", m, seed, cfg, worlds[k], progress, grid,
-                                                   cfg.train_segments))
+                                                   cfg.train_segments, cfg.train_style))
             else:
-                parts.append(cached_frames(name, n, seed, cfg, None, progress, grid, cfg.train_segments))
+                parts.append(cached_frames(name, n, seed, cfg, None, progress, grid, cfg.train_segments,
+                                           cfg.train_style))
     elif split == "val":
         maps = validation_maps()
         counts = _split_counts(n_frames, np.ones(len(maps)))
