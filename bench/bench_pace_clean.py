@@ -9,10 +9,12 @@ the prior is the true map ("clean" bias), and the network's PACE argmax is read 
   * mean_p_erroneous: mean P(erroneous) over the prior cells.
 
 Maps: the real validation maps (never trained on) and training towns, among them the held-out ones
-(changedet.training.HELD_OUT_WORLDS: never trained on by the nightly recipe).
+(changedet.training.HELD_OUT_WORLDS: never trained on by the nightly recipe). With --style the towns (not
+the real maps) are drawn as the training worlds are: cut into HD-map pieces, with companion lines beside
+kerbs and dividers (changedet.synth.style): the held-out measure of lines close together.
 
     .venv/bin/python -m bench.bench_pace_clean [--checkpoint models/weights/priormaskmap_tiny.pt]
-        [--frames 40] [--seed 1000] [--maps val,osm:osm/moscow.osm.gz,osm:kotka] [--json-out F]
+        [--frames 40] [--seed 1000] [--maps val,osm:osm/moscow.osm.gz,osm:kotka] [--style] [--json-out F]
 """
 
 from __future__ import annotations
@@ -28,6 +30,8 @@ import torch
 from changedet.bench.model import WEIGHTS_DIR
 from changedet.frames.model_zoo import load_network
 from changedet.synth.dataset import DatasetConfig, FrameSet, cached_frames, collate, validation_maps
+from changedet.synth.segments import SegmentConfig
+from changedet.synth.style import StyleConfig
 from changedet.training import HELD_OUT_WORLDS
 from models.pace import ERRONEOUS, OCC_THRESHOLD
 
@@ -65,6 +69,7 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=1000)
     ap.add_argument("--maps", default="val," + ",".join(HELD_OUT_WORLDS) + ",osm:kotka",
                     help="'val' (the real validation maps) and load_world names, comma-separated")
+    ap.add_argument("--style", action="store_true", help="draw the towns as the nightly recipe's training worlds")
     ap.add_argument("--json-out", type=Path, default=None)
     args = ap.parse_args()
     torch.set_num_threads(1)
@@ -72,13 +77,17 @@ def main() -> None:
     model.eval()
     cfg = DatasetConfig()
     names: list[str | Path] = []
+    real = set(validation_maps())
     for m in args.maps.split(","):
         names += validation_maps() if m == "val" else [m]
     rows = {}
     for name in names:
         t0 = time.perf_counter()
-        fs = FrameSet(cached_frames(name, args.frames, args.seed, cfg), "clean", args.seed, cfg)
-        label = Path(str(name)).name
+        styled = args.style and name not in real
+        frames = cached_frames(name, args.frames, args.seed, cfg, segments=SegmentConfig() if styled else None,
+                               style=StyleConfig() if styled else None)
+        fs = FrameSet(frames, "clean", args.seed, cfg)
+        label = Path(str(name)).name + (" (styled)" if styled else "")
         rows[label] = false_erroneous(model, fs) | {"seconds": round(time.perf_counter() - t0, 1)}
         r = rows[label]
         print(f"{label:45s} false erroneous {r['false_erroneous']:5.1f} %  (divider {r['by_class']['divider']}, "
@@ -86,7 +95,8 @@ def main() -> None:
               f"mean P(err) {r['mean_p_erroneous']:.3f}  [{r['frames']} frames]", flush=True)
     if args.json_out:
         args.json_out.parent.mkdir(parents=True, exist_ok=True)
-        args.json_out.write_text(json.dumps({"checkpoint": str(args.checkpoint), "seed": args.seed, "maps": rows},
+        args.json_out.write_text(json.dumps({"checkpoint": str(args.checkpoint), "seed": args.seed,
+                                             "style": args.style, "maps": rows},
                                             indent=2))
 
 
