@@ -6,7 +6,10 @@ the prior is the true map ("clean" bias), and the network's PACE argmax is read 
 
   * false_erroneous: share of prior cells whose argmax is ERRONEOUS (per class too, the class of the
     prior line in the cell: divider / ped_crossing / boundary);
-  * mean_p_erroneous: mean P(erroneous) over the prior cells.
+  * mean_p_erroneous: mean P(erroneous) over the prior cells;
+  * by_gap: the false share by the distance from the cell to the nearest point *inside* another line of the
+    frame (a line's next piece, met at its end, does not count): < 0.7 m, 0.7-1.5 m, farther; real maps draw
+    edge lines inside kerbs and lines in pairs, which our generators did not (changedet.synth.style).
 
 Maps: the real validation maps (never trained on) and training towns, among them the held-out ones
 (changedet.training.HELD_OUT_WORLDS: never trained on by the nightly recipe). With --style the towns (not
@@ -25,7 +28,9 @@ import time
 from pathlib import Path
 
 import numpy as np
+import shapely
 import torch
+from shapely.geometry import LineString, Polygon
 
 from changedet.bench.model import WEIGHTS_DIR
 from changedet.frames.model_zoo import load_network
@@ -33,15 +38,38 @@ from changedet.synth.dataset import DatasetConfig, FrameSet, cached_frames, coll
 from changedet.synth.segments import SegmentConfig
 from changedet.synth.style import StyleConfig
 from changedet.training import HELD_OUT_WORLDS
+from models.bev import DEFAULT_GRID
 from models.pace import ERRONEOUS, OCC_THRESHOLD
 
 CLASS_NAMES = ("divider", "ped_crossing", "boundary")
+GAP_BINS_M = (0.7, 1.5)  # by_gap: another line nearer than 0.7 m, 0.7-1.5 m, farther
+END_TOL_M = 0.05  # a nearest point this near a line's end is its end (the next piece of a cut line)
+ON_LINE_M = 0.2  # ... unless the cell lies on it
+
+
+def neighbour_gap(vectors: list, cells_rc: np.ndarray) -> np.ndarray:
+    """(N,) metres from each cell centre (row, col) to the second-nearest line of the frame, counting a
+    line only where its nearest point is inside it (not at an end) or the cell lies on it."""
+    pts = shapely.points(DEFAULT_GRID.pixel_to_ego(np.stack([cells_rc[:, 1] + 0.5, cells_rc[:, 0] + 0.5], -1)))
+    cols = [np.full(len(pts), np.inf), np.full(len(pts), np.inf)]
+    for c, p in vectors:
+        if len(p) < 2:
+            continue
+        g = Polygon(p).exterior if c == 1 else LineString(p)
+        d = shapely.distance(g, pts)
+        if c != 1:
+            pos = shapely.line_locate_point(g, pts)
+            inside = (pos > END_TOL_M) & (pos < g.length - END_TOL_M)
+            d = np.where(inside | (d < ON_LINE_M), d, np.inf)
+        cols.append(d)
+    return np.sort(np.stack(cols, 1), 1)[:, 1]
 
 
 @torch.no_grad()
 def false_erroneous(model, fs: FrameSet, batch_size: int = 8) -> dict:
     """PACE on correct priors: share of prior cells called erroneous (all, per class) and mean P(err)."""
     n_err, n_cells = np.zeros(4), np.zeros(4)  # per class 0..2, then all
+    g_err, g_cells = np.zeros(len(GAP_BINS_M) + 1), np.zeros(len(GAP_BINS_M) + 1)  # per gap bin
     p_sum = 0.0
     for a in range(0, len(fs), batch_size):
         batch = collate([fs.sample(i) for i in range(a, min(len(fs), a + batch_size))])
@@ -56,10 +84,21 @@ def false_erroneous(model, fs: FrameSet, batch_size: int = 8) -> dict:
         n_cells[3] += float(anyocc.sum())
         n_err[3] += float((anyocc & err).sum())
         p_sum += float(probs[:, ERRONEOUS][anyocc].sum())
+        for j in range(len(batch["gt"])):
+            rc = np.argwhere(anyocc[j].numpy())  # (N, 2) row, col
+            k = np.digitize(neighbour_gap(fs.frames.full_vectors(a + j), rc), GAP_BINS_M)  # the prior is the truth
+            e = err[j].numpy()[rc[:, 0], rc[:, 1]]
+            g_cells += np.bincount(k, minlength=len(g_cells))
+            g_err += np.bincount(k, weights=e.astype(np.float64), minlength=len(g_cells))
     share = n_err / np.maximum(n_cells, 1)
+    bins = [f"< {GAP_BINS_M[0]} m", f"{GAP_BINS_M[0]}-{GAP_BINS_M[1]} m", f">= {GAP_BINS_M[1]} m"]
     return {"frames": len(fs), "false_erroneous": round(100 * share[3], 1),
             "by_class": {CLASS_NAMES[c]: round(100 * share[c], 1) for c in range(3)},
-            "mean_p_erroneous": round(p_sum / max(n_cells[3], 1), 3), "prior_cells": int(n_cells[3])}
+            "mean_p_erroneous": round(p_sum / max(n_cells[3], 1), 3), "prior_cells": int(n_cells[3]),
+            "by_gap": {b: {"cells_share": round(100 * g_cells[q] / max(g_cells.sum(), 1), 1),
+                           "false_erroneous": round(100 * g_err[q] / max(g_cells[q], 1), 1),
+                           "share_of_false": round(100 * g_err[q] / max(g_err.sum(), 1), 1)}
+                       for q, b in enumerate(bins)}}
 
 
 def main() -> None:
@@ -93,6 +132,8 @@ def main() -> None:
         print(f"{label:45s} false erroneous {r['false_erroneous']:5.1f} %  (divider {r['by_class']['divider']}, "
               f"crossing {r['by_class']['ped_crossing']}, boundary {r['by_class']['boundary']})  "
               f"mean P(err) {r['mean_p_erroneous']:.3f}  [{r['frames']} frames]", flush=True)
+        print("    another line " + ";  ".join(f"{b}: {v['cells_share']}% of cells, {v['false_erroneous']}% false, "
+                                             f"{v['share_of_false']}% of the false" for b, v in r["by_gap"].items()))
     if args.json_out:
         args.json_out.parent.mkdir(parents=True, exist_ok=True)
         args.json_out.write_text(json.dumps({"checkpoint": str(args.checkpoint), "seed": args.seed,

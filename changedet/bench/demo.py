@@ -62,8 +62,9 @@ class DemoConfig:
     error_cap_m: float = 5.0  # map-error metric: distances are capped here (a missing element costs 5 m)
     error_spacing_m: float = 0.5  # map-error metric: sampling step along the geometry (one evidence cell)
     area_margin_m: float = 2.0  # map-error metric: the change area is grown by this much
-    modified_tol_m: float = 0.1  # false updates: a tile counts as modified where the map moved more than this
-    #                              (a third of the 0.3 m patch-accuracy target; splices keep the rest exact)
+    # false updates: the benchmark's rule (metrics.QualityConfig: a tile is modified where >= 0.5 m of the
+    # map moved > 0.25 m), so the demo and `changedet bench changes` count the same thing
+    quality: metrics.QualityConfig = field(default_factory=metrics.QualityConfig)
     console_width: int = 132  # rich tables when the output is not a terminal (logs, README captures)
 
 
@@ -114,34 +115,6 @@ def area_error(map_elements: list[MapElement], true_elements: list[MapElement], 
         return float(cap)
     d = np.sqrt(((a[:, None, :] - b[None, :, :]) ** 2).sum(-1))  # (A, B)
     return float(0.5 * (np.minimum(d.min(axis=1), cap).mean() + np.minimum(d.min(axis=0), cap).mean()))
-
-
-def _points_along(g, spacing: float) -> np.ndarray:
-    line = g.exterior if g.geom_type == "Polygon" else g
-    n = max(2, int(np.ceil(line.length / spacing)) + 1)
-    return shapely.get_coordinates(line.interpolate(np.linspace(0.0, line.length, n)))  # (n, 2)
-
-
-def modified_tiles(ops, tol: float, spacing: float) -> set[int]:
-    """Tiles where applied ops really moved the map: all of an added / retired element, and the parts of
-    a replaced one whose old and new geometry are more than `tol` apart."""
-    from mapstore import tiles
-
-    pts = []
-    for op in ops:
-        if op.kind == "add" and op.geom is not None:
-            pts.append(_points_along(op.geom, spacing))
-        elif op.kind == "retire" and op.old_geom is not None:
-            pts.append(_points_along(op.old_geom, spacing))
-        elif op.kind == "replace" and op.geom is not None and op.old_geom is not None:
-            for a, b in ((op.geom, op.old_geom), (op.old_geom, op.geom)):
-                p = _points_along(a, spacing)
-                pts.append(p[shapely.distance(shapely.points(p), b) > tol])
-    if not pts:
-        return set()
-    xy = np.concatenate(pts)
-    tid, _ = tiles.cell_of(xy[:, 0], xy[:, 1])
-    return {int(t) for t in np.unique(tid)}
 
 
 # ---------------------------------------------------------------- the demo
@@ -285,7 +258,7 @@ def _results(res: DemoResult, scenario, detected_after: list[set[int]], cfg: Dem
                     if any(p.target == k for p in scenario.night_plan(n))} for n in range(1, cfg.nights + 1)]
     ev_scores = metrics.event_detection(events, nights_seen, detected_after)
     applied = [p for p in patches if p.status == "applied"]
-    modified = modified_tiles([op for p in applied for op in p.ops], cfg.modified_tol_m, cfg.error_spacing_m)
+    modified = metrics.modified_tiles(applied, cfg.quality)
     all_tiles = {s["tile_id"] for s in states} | truth
     false_updates = metrics.false_update_share(modified, truth, all_tiles, ignore)
     err_rows, errs = [], []
