@@ -245,11 +245,13 @@ def test_restriped_stretch_of_a_long_way_is_replaced(tmp_path):
         store.close()
 
 
-@pytest.mark.parametrize("err, shift, retired", [(0.9, 0.0, True), (0.9, 0.7, True), (0.2, 0.0, False)])
+@pytest.mark.parametrize("err, shift, retired", [(0.9, 0.0, True), (0.9, 0.7, True), (0.9, 2.5, True),
+                                                 (0.2, 0.0, False)])
 def test_crossing_the_drives_still_draw_is_retired_when_its_cells_saw_no_paint(store, err, shift, retired):
     """The network's anchored query copies a deleted crossing from the prior, so every drive still draws it (in
-    place, or drifted by more than the replace tolerance); its own cells read erroneous. The cells decide: a
-    retire (flagged for the reviewer), never a replace, but nothing where they read reliable."""
+    place, drifted by more than the replace tolerance, or drifted 2.5 m off, overlapping it by IoU 0.23, onto
+    cells that show no paint); its own cells read erroneous. The cells decide: a retire (flagged for the
+    reviewer), never a replace, but nothing where they read reliable."""
     copy = shapely.affinity.translate(S.C1, xoff=shift)
     for i in range(3):
         S.add_traversal(store, f"log{i}", [(2, S.B1), (2, S.B2), (0, S.D1), (1, copy)], seed=50 + i)
@@ -265,6 +267,22 @@ def test_crossing_the_drives_still_draw_is_retired_when_its_cells_saw_no_paint(s
         assert ops == []
     ops_off, _ = diff_group(store, S.REGION, [S.TILE], PatchConfig(retire_copied_crossings=False))
     assert all(op.kind != "retire" for op in ops_off)  # the rule off: a crossing the drives drew is kept
+
+
+def test_a_crossing_moved_onto_new_paint_is_moved_not_retired(store):
+    """The same drift of 2.5 m, but the drives' crossing lies on new paint (its own cells read erroneous: a
+    true line the prior lacks) while the old place reads erroneous too: a move, so a replace, no retire."""
+    moved = shapely.affinity.translate(S.C1, xoff=2.5)
+    for i in range(3):
+        S.add_traversal(store, f"log{i}", [(2, S.B1), (2, S.B2), (0, S.D1), (1, moved)], seed=50 + i)
+    for g in (S.B1, S.B2, S.D1):
+        S.write_cells(store, g.intersection(shapely.box(0, 0, 50, 50)), 3, rel=0.9, err=0.05)
+    S.write_cells(store, S.C1, 3, rel=0.05, err=0.9)
+    S.write_cells(store, moved.difference(S.C1.buffer(0.5)), 3, rel=0.3, err=0.6)
+    S.set_tile(store, support=3)
+    ops, _ = diff_group(store, S.REGION, [S.TILE])
+    assert [(op.kind, op.element_id) for op in ops] == [("replace", "c1")]
+    assert ops[0].evidence["new_place"]["observed_cells"] >= 4
 
 
 def test_a_line_every_drive_still_draws_is_not_retired_on_its_cells_alone(store):

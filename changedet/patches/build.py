@@ -94,6 +94,11 @@ class PatchConfig:
     retire_copied_crossings: bool = True
     copy_iou_min: float = 0.5  # ... a drawn crossing overlapping the prior's this much is a copy of it, drifted or
     #                            not (a crossing moved by half its ~4 m width overlaps its old place by ~1/3)
+    # ... and so is one drawn farther off whose new place shows no paint (fewer than this many own cells seen
+    # well, or their mean P(erroneous) below the floor; = VetConfig.min_new_place_*, which would drop its move):
+    # a copy drifted 1-1.7 m off a deleted crossing (AV2 3bffdcff) is a move to nowhere, not a move
+    copy_new_place_cells: int = 4
+    copy_new_place_err: float = 0.15
     # crossings painted where the prior has nothing, found in the pooled PACE cells (changedet.patches.cell_crossings)
     # and added when no fused crossing is there: PriorMaskMap's vectors never draw them; None = off
     cell_crossings: CellCrossingConfig | None = field(default_factory=CellCrossingConfig)
@@ -254,6 +259,16 @@ def element_unseen(store: MapStore, region: str, element_id: str, tile_ids: list
 def _iou(a: BaseGeometry, b: BaseGeometry) -> float:
     union = a.union(b).area
     return float(a.intersection(b).area / union) if union > 0 else 0.0
+
+
+def _is_copy(store: MapStore, region: str, new: BaseGeometry, p: MapElement, prior: list[MapElement],
+             area: BaseGeometry, cfg: PatchConfig) -> bool:
+    """Is the crossing the drives drew (`new`) a copy of the prior crossing `p` rather than a move: it overlaps
+    p by >= copy_iou_min, or its new place shows no paint (`new_place_evidence` below the copy_new_place_*)."""
+    if _iou(new, p.geom) >= cfg.copy_iou_min:
+        return True
+    place = new_place_evidence(store, region, new, p.geom, _others_than(prior, p), area, cfg)
+    return place["observed_cells"] < cfg.copy_new_place_cells or place["err_mean"] < cfg.copy_new_place_err
 
 
 def _cells_say_gone(ev: dict[str, Any], cfg: PatchConfig) -> bool:
@@ -540,7 +555,7 @@ def diff_group(store: MapStore, region: str, tile_ids: list[int], cfg: PatchConf
         else:
             new = _splice(p.geom, [f.geom for f in fs])
         moved = group_displacement(new, p.geom, area, cfg.point_spacing_m)
-        if p.cls == PED_CROSSING and cfg.retire_copied_crossings and _iou(new, p.geom) >= cfg.copy_iou_min:
+        if p.cls == PED_CROSSING and cfg.retire_copied_crossings and _is_copy(store, region, new, p, prior, area, cfg):
             ev = element_evidence(store, region, p.geom.intersection(area), cfg, _others_than(prior, p))
             if _cells_say_gone(ev, cfg):
                 copied[j] = ev
