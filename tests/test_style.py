@@ -76,6 +76,8 @@ def test_bad_style_config_is_refused():
         StyleConfig(edge_line_p=1.5)
     with pytest.raises(ValueError, match="pair_offset_m"):
         StyleConfig(pair_offset_m=(1.0, 0.5))
+    with pytest.raises(ValueError, match="cover"):
+        StyleConfig(cover=(0.5, 1.5))
 
 
 def test_styled_frames_are_cached_apart_and_hold_the_companions(tmp_path, monkeypatch):

@@ -38,12 +38,13 @@ from mapstore.elements import BOUNDARY, DIVIDER, MapElement
 SOLID_WHITE = {"mark_type": "SOLID_WHITE", "dashed": False, "solid": True, "color": "white"}
 DASHED_WHITE = {"mark_type": "DASHED_WHITE", "dashed": True, "solid": False, "color": "white"}
 ROAD_SIDE_PROBE_M = 2.0  # ours: a kerb's road side is the side whose point this far off is nearer a lane
+LANE_SEARCH_M = 10.0  # ours: lanes farther than this from that point do not count (a kerb with no lane near)
 
 
 @dataclass(frozen=True)
 class StyleConfig:
-    """Companion lines per training world (ours, sized so that 10-15 % of line cells have a line within
-    1.5 m, as on the AV2 logs; docs/results.md)."""
+    """Companion lines per training world (ours: sized so that about as many line cells have another line
+    0.7-1.5 m away as on the AV2 logs, 9-14 %; the styled towns have 5.5-16.6 %, docs/decisions.md)."""
 
     edge_line_p: float = 0.2  # share of kerbs (boundaries) given an edge line
     edge_offset_m: tuple[float, float] = (0.4, 1.5)  # edge line to kerb, uniform
@@ -60,8 +61,8 @@ class StyleConfig:
                 raise ValueError(f"StyleConfig.{name} must be in [0, 1], got {getattr(self, name)}")
         for name in ("edge_offset_m", "pair_offset_m", "cover"):
             lo, hi = getattr(self, name)
-            if not 0.0 < lo <= hi:
-                raise ValueError(f"StyleConfig.{name} needs 0 < lo <= hi, got ({lo}, {hi})")
+            if not 0.0 < lo <= hi or (name == "cover" and hi > 1.0):
+                raise ValueError(f"StyleConfig.{name} needs 0 < lo <= hi (<= 1 for cover), got ({lo}, {hi})")
 
 
 def _stretch(line: LineString, cover: tuple[float, float], rng: np.random.Generator) -> LineString:
@@ -72,8 +73,8 @@ def _stretch(line: LineString, cover: tuple[float, float], rng: np.random.Genera
 
 
 def _lane_distance(p, lanes: STRtree, centrelines: list) -> float:
-    """Metres from point p to the nearest lane centreline within 10 m (inf when none)."""
-    near = lanes.query(p.buffer(10.0))
+    """Metres from point p to the nearest lane centreline within LANE_SEARCH_M (inf when none)."""
+    near = lanes.query(p.buffer(LANE_SEARCH_M))
     return min(float(centrelines[i].distance(p)) for i in near) if len(near) else np.inf
 
 
