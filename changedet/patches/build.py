@@ -261,14 +261,10 @@ def _iou(a: BaseGeometry, b: BaseGeometry) -> float:
     return float(a.intersection(b).area / union) if union > 0 else 0.0
 
 
-def _is_copy(store: MapStore, region: str, new: BaseGeometry, p: MapElement, prior: list[MapElement],
-             area: BaseGeometry, cfg: PatchConfig) -> bool:
-    """Is the crossing the drives drew (`new`) a copy of the prior crossing `p` rather than a move: it overlaps
-    p by >= copy_iou_min, or its new place shows no paint (`new_place_evidence` below the copy_new_place_*)."""
-    if _iou(new, p.geom) >= cfg.copy_iou_min:
-        return True
-    place = new_place_evidence(store, region, new, p.geom, _others_than(prior, p), area, cfg)
-    return place["observed_cells"] < cfg.copy_new_place_cells or place["err_mean"] < cfg.copy_new_place_err
+def _shows_paint(place: dict[str, Any], cfg: PatchConfig) -> bool:
+    """Does a drawn crossing's new place (`new_place_evidence`) show paint: >= copy_new_place_cells seen well,
+    reading >= copy_new_place_err erroneous? A crossing drawn where none shows is a copy of the prior's."""
+    return place["observed_cells"] >= cfg.copy_new_place_cells and place["err_mean"] >= cfg.copy_new_place_err
 
 
 def _cells_say_gone(ev: dict[str, Any], cfg: PatchConfig) -> bool:
@@ -555,21 +551,29 @@ def diff_group(store: MapStore, region: str, tile_ids: list[int], cfg: PatchConf
         else:
             new = _splice(p.geom, [f.geom for f in fs])
         moved = group_displacement(new, p.geom, area, cfg.point_spacing_m)
-        if p.cls == PED_CROSSING and cfg.retire_copied_crossings and _is_copy(store, region, new, p, prior, area, cfg):
-            ev = element_evidence(store, region, p.geom.intersection(area), cfg, _others_than(prior, p))
-            if _cells_say_gone(ev, cfg):
-                copied[j] = ev
-                continue
+        others = _others_than(prior, p) if p.cls == PED_CROSSING or moved > cfg.replace_tol_m else None
+        place = None  # the new place's cell evidence, once computed (a crossing's geometry is not refined)
+        if p.cls == PED_CROSSING and cfg.retire_copied_crossings:
+            # a copy: it overlaps the prior crossing, or it was drawn off it where no paint shows
+            copy = _iou(new, p.geom) >= cfg.copy_iou_min
+            if not copy:
+                place = new_place_evidence(store, region, new, p.geom, others, area, cfg)
+                copy = not _shows_paint(place, cfg)
+            if copy:
+                ev = element_evidence(store, region, p.geom.intersection(area), cfg, others)
+                if _cells_say_gone(ev, cfg):
+                    copied[j] = ev
+                    continue
         if moved > cfg.replace_tol_m:
-            others = _others_than(prior, p)
             refined = None
             if cfg.refine is not None and isinstance(new, LineString):
                 if paint is None:
                     paint = PaintCells.load(store, region, tile_ids, cfg.refine)
                 new, refined = refine_to_paint(new, p.geom, others, area, paint, cfg.refine)
                 moved = group_displacement(new, p.geom, area, cfg.point_spacing_m)
-            ev = _fused_evidence(fs) | {"displacement_m": moved, "kind": "moved",
-                                        "new_place": new_place_evidence(store, region, new, p.geom, others, area, cfg)}
+            if place is None:
+                place = new_place_evidence(store, region, new, p.geom, others, area, cfg)
+            ev = _fused_evidence(fs) | {"displacement_m": moved, "kind": "moved", "new_place": place}
             if refined is not None:
                 ev["refined"] = refined
             ev["confidence"] = _op_confidence(ev["support"], ev["score"], cfg)
