@@ -14,10 +14,12 @@ from changedet.patches.lifecycle import (
     approve_patch,
     load_patch,
     reject_patch,
+    reset_set,
     rollback_patch,
     save_patch,
 )
 from changedet.patches.vet import vet_candidates
+from mapstore import tiles
 from mapstore.geojson_io import export_features
 from mapstore.store import MapStore, StoreError
 from mapstore.versioning import Op, PatchConflict, apply_ops, live_snapshot, revert, rollback
@@ -173,3 +175,39 @@ def test_patch_life_cycle_guards_and_rollback(store):
     reject_patch(store, "Pother", "not convinced")
     with pytest.raises(PatchError, match="rejected.*not convinced"):
         apply_patch(store, "Pother")
+
+
+def _stale_votes(store: MapStore, tile: int, logs: list[str]) -> None:
+    """Per-(tile, log) summaries that vote "changed" (err 40 of 440), judged against the prior before a patch."""
+    for log in logs:
+        store.con.execute("INSERT INTO tile_traversals (region, tile_id, log_id, cells_observed, prior_occupied, "
+                          "err_mass, rel_mass, observed_at) VALUES (?, ?, ?, 4000, 600, 40.0, 400.0, ?)",
+                          [S.REGION, tile, log, S.NOW]).fetchall()
+
+
+def test_a_patch_resets_every_tile_its_ops_move_not_only_its_group(store):
+    # d1 (y = 17, x -50..150) re-striped 1 m over x 30..70: its group is tile (0, 0), but the moved stretch runs
+    # 20 m into tile (1, 0); west of x 30 the new line is the old one within 5 cm (a re-estimate, not a move)
+    new = LineString([(-50, 17.05), (25, 17.0), (30, 18), (70, 18), (75, 17.0), (150, 16.95)])
+    east, west = int(tiles.tile_id(1, 0)), int(tiles.tile_id(-1, 0))
+    _stale_votes(store, east, ["a", "b"])
+    _stale_votes(store, west, ["a", "b"])
+    p = Patch("Pmove", S.REGION, [S.TILE], [Op("replace", "d1", 0, geom=new, old_geom=S.D1,
+                                               base_hash=h(store, "d1"), evidence={"support": 3})],
+              {"base_version": 1, "logs": [], "evidence": {}}, 0.8, status="approved")
+    with store.transaction():
+        save_patch(store, p)
+    assert reset_set(p) == sorted([S.TILE, east])
+
+    def traversal_rows(tile: int) -> int:
+        return store.con.execute("SELECT count(*) FROM tile_traversals WHERE tile_id = ?", [tile]).fetchone()[0]
+
+    def state(tile: int) -> str | None:
+        r = store.con.execute("SELECT state FROM tile_state WHERE tile_id = ?", [tile]).fetchone()
+        return r and r[0]
+
+    apply_patch(store, "Pmove")
+    assert (state(S.TILE), state(east), traversal_rows(east)) == ("patched", "patched", 0)
+    assert (state(west), traversal_rows(west)) == (None, 2)  # untouched: its evidence still judges its prior
+    rollback_patch(store, "Pmove")  # the old line is back in both tiles: both reset again
+    assert (state(east), traversal_rows(east), traversal_rows(west)) == ("patched", 0, 2)

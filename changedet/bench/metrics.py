@@ -28,6 +28,7 @@ import numpy as np
 import shapely
 from shapely.geometry.base import BaseGeometry
 
+from changedet.patches.moved import MovedConfig, far_points, lines_of, moved_tiles, sample_points
 from mapstore import tiles
 
 
@@ -147,7 +148,7 @@ def detectable_tiles(record: Any, prior: dict[str, Any], true: dict[str, Any],
             changed.append(sample_points(b.geom, config.detect_spacing_m))
             continue
         for g, h in ((a.geom, b.geom), (b.geom, a.geom)):
-            changed.append(_far_points(g, h, config.detect_spacing_m, config.min_detectable_m))
+            changed.append(far_points(g, h, config.detect_spacing_m, config.min_detectable_m))
     pts = np.concatenate(changed) if changed else np.zeros((0, 2))
     if len(pts) == 0:
         return set()
@@ -165,7 +166,7 @@ def _visible(g: BaseGeometry, other: dict[str, Any], config: MetricsConfig) -> n
     near = [e.geom for e in other.values() if e.geom.distance(g) <= config.min_detectable_m]
     if not near or len(pts) == 0:
         return pts
-    lines = shapely.union_all([ln for h in near for ln in _lines_of(h)])
+    lines = shapely.union_all([ln for h in near for ln in lines_of(h)])
     return pts[shapely.distance(shapely.points(pts), lines) > config.min_detectable_m]
 
 
@@ -305,36 +306,6 @@ class QualityConfig:
     #                                  line end touching a tile edge does not modify the tile beyond it
     retire_match_m: float = 1.0  # a retired element with a true element of its class within this chamfer
     #                              distance was still there (a wrong retire); 1.0 m is the middle AP threshold
-
-
-def _lines_of(g: BaseGeometry) -> list[BaseGeometry]:
-    """Line parts of a geometry (a polygon's exterior, the parts of a multi-geometry)."""
-    out = []
-    for p in shapely.get_parts(g):
-        if p.is_empty:
-            continue
-        if p.geom_type == "Polygon":
-            out.append(p.exterior)
-        elif p.geom_type in ("LineString", "LinearRing"):
-            out.append(p)
-    return out
-
-
-def _far_points(g, other, spacing_m: float, tol_m: float) -> np.ndarray:
-    """Points sampled along g every spacing_m that lie more than tol_m from other's lines -> (K, 2)."""
-    pts = sample_points(g, spacing_m)
-    if not len(pts):
-        return np.zeros((0, 2))
-    return pts[shapely.distance(shapely.points(pts), shapely.union_all(_lines_of(other))) > tol_m]
-
-
-def sample_points(g: BaseGeometry, spacing: float) -> np.ndarray:
-    """(N, 2) points every `spacing` metres along a geometry's lines (outlines for polygons), ends kept."""
-    pts = []
-    for line in _lines_of(g):
-        n = max(2, int(np.ceil(line.length / spacing)) + 1)
-        pts.append(shapely.get_coordinates(line.interpolate(np.linspace(0.0, line.length, n))))
-    return np.concatenate(pts) if pts else np.zeros((0, 2))
 
 
 def change_windows(areas: Sequence[BaseGeometry], lanes: Sequence[Any], config: QualityConfig = QualityConfig()
@@ -491,7 +462,7 @@ def chamfer_m(a: BaseGeometry, b: BaseGeometry, spacing: float) -> float:
     pa_, pb = sample_points(a, spacing), sample_points(b, spacing)
     if len(pa_) == 0 or len(pb) == 0:
         return float("inf")
-    la, lb = shapely.union_all(_lines_of(a)), shapely.union_all(_lines_of(b))
+    la, lb = shapely.union_all(lines_of(a)), shapely.union_all(lines_of(b))
     return 0.5 * float(shapely.distance(shapely.points(pa_), lb).mean() + shapely.distance(shapely.points(pb), la).mean())
 
 
@@ -575,20 +546,8 @@ def retire_accuracy(patches: Sequence[Any], true_elements: Sequence[Any], config
 
 
 def modified_tiles(patches: Sequence[Any], config: QualityConfig = QualityConfig()) -> set[int]:
-    """Tiles where applied ops moved the map: points of the new (old) geometry farther than `modified_tol_m`
-    from the old (new) one, or of an added or retired element, at least `modified_min_len_m` of them per tile."""
-    moved: list[np.ndarray] = []  # (N, 2) points every geom_spacing_m
-    for p in patches:
-        for op in p.ops:
-            if op.kind == "add":
-                moved.append(sample_points(op.geom, config.geom_spacing_m))
-            elif op.kind == "retire":
-                moved.append(sample_points(op.old_geom, config.geom_spacing_m))
-            else:
-                for a, b in ((op.geom, op.old_geom), (op.old_geom, op.geom)):
-                    moved.append(_far_points(a, b, config.geom_spacing_m, config.modified_tol_m))
-    pts = np.concatenate(moved) if moved else np.zeros((0, 2))
-    if len(pts) == 0:
-        return set()
-    ids, counts = np.unique(_point_tile_ids(pts), return_counts=True)
-    return {int(t) for t in ids[counts * config.geom_spacing_m >= config.modified_min_len_m]}
+    """Tiles where applied ops moved the map (`changedet.patches.moved.moved_tiles`, with this config's
+    `modified_tol_m`, `modified_min_len_m` and `geom_spacing_m`)."""
+    moved = MovedConfig(tol_m=config.modified_tol_m, min_len_m=config.modified_min_len_m,
+                        spacing_m=config.geom_spacing_m)
+    return moved_tiles([op for p in patches for op in p.ops], moved)

@@ -7,7 +7,9 @@ Statuses (sql/migrations/001_initial.sql):
     applied --rollback--> rolled_back
 Applying writes the map version (`mapstore.versioning.apply_ops`), the patch's status and version,
 and resets the evidence of the patch's tiles (`changedet.decide.reset_tiles`: they become
-`patched`) in ONE transaction. Rolling back restores the live set from before the patch exactly
+`patched`) in ONE transaction; the patch's tiles are its group's and every tile its operations move
+(`changedet.patches.moved`: a re-drawn divider's changed stretch can reach into a tile the drives had not
+flagged, and the evidence there was judged against the old geometry). Rolling back restores the live set from before the patch exactly
 (`mapstore.versioning.rollback` when the patch is the latest version, `revert` otherwise) and
 resets the tiles' evidence again, because it was gathered against the patched prior.
 """
@@ -19,10 +21,12 @@ from typing import Any
 
 from changedet import decide
 from changedet.patches.model import PATCH_STATUSES, PENDING, Patch
+from changedet.patches.moved import MovedConfig, moved_tiles
 from mapstore.store import MapStore, StoreError
 from mapstore.versioning import Op, PatchConflict, VersioningConfig, apply_ops, revert, rollback
 
 DEFAULT_VERSIONING = VersioningConfig()
+DEFAULT_MOVED = MovedConfig()
 
 
 class PatchError(StoreError):
@@ -117,6 +121,11 @@ def reject_patch(store: MapStore, patch_id: str, reason: str = "rejected by hand
     return p
 
 
+def reset_set(p: Patch, moved: MovedConfig = DEFAULT_MOVED) -> list[int]:
+    """The tiles whose evidence applying (or rolling back) `p` makes stale: its group's and those its ops move."""
+    return sorted(set(p.tiles) | moved_tiles(p.ops, moved))
+
+
 def apply_patch(store: MapStore, patch_id: str, cfg: VersioningConfig = DEFAULT_VERSIONING) -> int:
     """Apply an approved patch as a new map version; returns the version.
 
@@ -130,7 +139,7 @@ def apply_patch(store: MapStore, patch_id: str, cfg: VersioningConfig = DEFAULT_
             if p.base_version is not None and p.base_version < v - 1:
                 p.reasons.append(f"re-based from version {p.base_version} onto {v - 1}")
             save_patch(store, p)
-            decide.reset_tiles(store, p.region, p.tiles)
+            decide.reset_tiles(store, p.region, reset_set(p))
     except PatchConflict as e:
         with store.transaction():
             p.status = "rejected"
@@ -151,7 +160,7 @@ def rollback_patch(store: MapStore, patch_id: str) -> int:
         p.status = "rolled_back"
         p.reasons.append(f"rolled back at version {v}")
         save_patch(store, p)
-        decide.reset_tiles(store, p.region, p.tiles)
+        decide.reset_tiles(store, p.region, reset_set(p))
     return v
 
 
