@@ -111,6 +111,20 @@ def test_traversals_cover_each_part() -> None:
     assert both_dirs == {"cc", "cw"}  # both directions of the street are driven
 
 
+def test_a_planned_traversal_sees_its_target_not_a_stub_that_dead_ends_on_it() -> None:
+    # a long street over the target, and beside it a 10 m lane with no links (a cropped map's edge): a drive
+    # on the stub touches the target in 2 frames (1 s) and ends; evidence needs ~5 frames over a cell
+    long = Lane(id="long", centerline=LineString([(-300, 0), (300, 0)]), width=LANE_W)
+    stub = Lane(id="stub", centerline=LineString([(-5, LANE_W), (5, LANE_W)]), width=LANE_W)
+    target = box(-3, -2, 3, 5)
+    cfg = DriveConfig(duration_s=30.0)
+    drives = plan_traversals([long, stub], np.random.default_rng(4), 8, cover=target, cfg=cfg)
+    near = [int((shapely.distance(target, shapely.points(d.true_poses.xy())) <= cfg.target_view_m).sum())
+            for d in drives]
+    assert min(near) >= cfg.min_target_frames, near
+    assert {d.route[0] for d in drives} == {"long"}
+
+
 def test_bad_lanes_are_refused() -> None:
     with pytest.raises(ValueError, match="no lanes"):
         LaneGraph([])

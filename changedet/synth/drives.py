@@ -57,6 +57,12 @@ class DriveConfig:
     approach_frac: tuple[float, float] = (0.1, 0.9)  # a traversal reaches its target this far into the drive
     cover_tries: int = 20  # attempts per traversal to find a route over its target area
     min_frames: int = 2  # a drive shorter than this is re-planned
+    # a planned traversal should see its target: this many frames within target_view_m of it (evidence counts a
+    # cell seen in >= 14 BEV samples, ~5 frames x 2.8: changedet.evidence EvidenceConfig.occupied_min_samples).
+    # Near the edge of a cropped map a route can dead-end a frame or two past the target; of the cover_tries
+    # routes the first that reaches this is taken, else the one with the most such frames
+    min_target_frames: int = 5
+    target_view_m: float = 15.0  # the sensor's half-width (models.bev BEVGrid.y_max)
 
 
 @dataclass
@@ -282,6 +288,7 @@ def plan_traversals(
         part = parts[i % len(parts)]
         target_zone = part.buffer(cfg.cover_tolerance_m)
         best: Drive | None = None
+        best_seen = -1
         for _ in range(cfg.cover_tries):
             cands = graph.lanes_near(part) or [graph.nearest_lane(part)]
             lane = cands[int(rng.integers(len(cands)))]
@@ -296,8 +303,13 @@ def plan_traversals(
             lo_v = _road_speed(graph, lane, 0.0)  # slowest speed on the target lane's road type
             lead = float(rng.uniform(*cfg.approach_frac)) * cfg.duration_s * lo_v
             d = _drive_on_route(graph, route, max(0.0, s_target - lead), rng, drive_id, i)
-            if len(d) >= cfg.min_frames and shapely.intersects(target_zone, shapely.points(d.true_poses.xy())).any():
-                best = d
+            pts = shapely.points(d.true_poses.xy())
+            if len(d) < cfg.min_frames or not shapely.intersects(target_zone, pts).any():
+                continue
+            seen = int((shapely.distance(part, pts) <= cfg.target_view_m).sum())
+            if seen > best_seen:
+                best, best_seen = d, seen
+            if seen >= cfg.min_target_frames:
                 break
         if best is None:
             raise ValueError(f"could not plan a traversal over cover part {i % len(parts)} "
