@@ -316,3 +316,23 @@ def test_a_stub_with_two_erroneous_cells_is_not_retired(tmp_path):
         assert [(o.kind, o.element_id) for o in ops] == [("retire", "c1")]
         ops, _ = diff_group(store, S.REGION, [S.TILE], PatchConfig(retire_min_cells=2))
         assert sorted((o.kind, o.element_id) for o in ops) == [("retire", "c1"), ("retire", "stub")]
+
+
+def test_a_refinement_across_a_zig_zag_of_the_spliced_line_drops_the_fold_and_keeps_the_move():
+    """The fused piece of a re-striped divider (paint moved 1.5 m over x 5..45) ends at x 22, where the splice
+    zig-zags back onto the prior's line for the rest of the group. Sliding the tail onto the paint turns the
+    normals at the zig-zag and folds the line in a small loop; the points left behind are dropped and the tail
+    still lands on the paint (before, the whole refinement was given up and the tail stayed 1.5 m off)."""
+    from changedet.patches.refine import PaintCells, RefineConfig, refine_to_paint
+
+    truth = LineString([(-50, 17), (0, 17), (5, 18.5), (45, 18.5), (50, 17), (150, 17)])
+    zig_zag = [(22, 18.5), (22.3, 17.2), (22.8, 17.6), (23.2, 17.0)]
+    spliced = LineString([(-50, 17), (0, 17), (5, 18.5), *zig_zag, (50, 17), (150, 17)])
+    tid, cell = tiles.cell_of(*shapely.get_coordinates(truth.intersection(shapely.box(6, 0, 44, 50)).segmentize(0.25)).T)
+    grid = np.full(tiles.CELLS_IN_TILE, 0.02)  # seen, no paint ...
+    grid[cell[tid == S.TILE]] = 0.5  # ... but the new line's
+    line, info = refine_to_paint(spliced, S.D1, shapely.GeometryCollection(), shapely.box(0, 0, 50, 50),
+                                 PaintCells({S.TILE: grid}), RefineConfig())
+    tail = shapely.get_coordinates(line.intersection(shapely.box(27, 0, 40, 50)).segmentize(0.5))
+    assert line.is_simple and info["refined_median_m"] == pytest.approx(1.5)
+    assert max(shapely.distance(shapely.points(tail), truth)) < 0.25

@@ -57,7 +57,7 @@ from changedet.patches.cell_crossings import CellCrossingConfig, painted_crossin
 from changedet.patches.fuse import FuseConfig, FusedElement, ObservedVector, clip_to_area, fuse
 from changedet.patches.lifecycle import save_patch, supersede
 from changedet.patches.model import PATCH_STATUSES, PENDING, Patch, patch_confidence  # noqa: F401  (Patch is built here)
-from changedet.patches.refine import PaintCells, RefineConfig, refine_to_paint
+from changedet.patches.refine import PaintCells, RefineConfig, forward_only, refine_to_paint
 from mapstore import tiles
 from mapstore.elements import PED_CROSSING, MapElement
 from mapstore.store import MapStore
@@ -391,10 +391,8 @@ def _spliced(prior: LineString, spans: list[tuple[float, float, LineString]], si
     pts = np.array([c[:2] for c in coords], dtype=np.float64)
     keep = np.concatenate([[True], np.linalg.norm(np.diff(pts, axis=0), axis=1) > 1e-9])
     pts = pts[keep]
-    if not prior.is_ring and len(pts) > 2:
-        s = shapely.line_locate_point(prior, shapely.points(pts))  # (P,) arc length along the prior
-        ahead = s >= np.maximum.accumulate(s) - SPLICE_BACKTRACK_M  # points behind the way so far: a hook
-        pts = pts[ahead] if ahead.sum() >= 2 else pts
+    if not prior.is_ring:
+        pts = forward_only(pts, prior, SPLICE_BACKTRACK_M)  # points behind the way so far: a hook
     return LineString(pts)
 
 

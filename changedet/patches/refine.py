@@ -7,7 +7,9 @@ line the prior lacks) in the cells it covers. `refine_to_paint` slides each poin
 its normal to the strongest such cell within `search_m` (of offsets as strong, the smallest; a point within
 one cell of paint stays), counting only cells that neither the old line nor another prior element pass
 through (the old line's cells read erroneous too: paint gone). The offsets are smoothed along the line; a
-stretch with too little evidence, and a refinement that would fold the line, keep the fused geometry.
+stretch with too little evidence keeps the fused geometry; where the shifted line folds (normals turned at a
+zig-zag of the spliced line), the points behind the way so far are dropped, and if it still folds, the
+fused geometry is kept.
 
 In: the replace's new line (region metres), its old line, the other prior elements, the group's area and
 the group's pooled cells (`PaintCells.load`). Out: the refined line and how much of it moved.
@@ -39,6 +41,7 @@ class RefineConfig:
     min_move_m: float = 0.5  # one evidence cell: a point nearer than this to paint is where the cells put it
     window_m: float = 4.0  # offsets are the running median over this much of the line
     min_support_share: float = 0.5  # ... of which at least this share of the points found paint; else no move
+    backtrack_m: float = 0.05  # = build.SPLICE_BACKTRACK_M: along-line jitter of a point that is not a fold
 
 
 @dataclass
@@ -72,6 +75,16 @@ class PaintCells:
                 k = tid == t
                 out[k] = grid[cell[k]]
         return out
+
+
+def forward_only(pts: np.ndarray, along: LineString, backtrack_m: float) -> np.ndarray:
+    """(P, 2) points of a line -> those not behind the way so far along the open line `along` (by more than
+    backtrack_m of arc length: a hook or fold is dropped, along-line jitter is kept); all when < 2 would stay."""
+    if len(pts) <= 2:
+        return pts
+    s = shapely.line_locate_point(along, shapely.points(pts))  # (P,) arc length along `along`
+    ahead = s >= np.maximum.accumulate(s) - backtrack_m
+    return pts[ahead] if ahead.sum() >= 2 else pts
 
 
 def _normals(pts: np.ndarray) -> np.ndarray:
@@ -140,7 +153,11 @@ def refine_to_paint(new: LineString, old: BaseGeometry, others: BaseGeometry, ar
     at = np.concatenate([shapely.line_locate_point(new, shapely.points(verts[keep])), s[inside]])
     xy = np.concatenate([verts[keep], refined])[np.argsort(at, kind="stable")]
     line = LineString(xy)
-    if new.is_simple and not line.is_simple:  # a shift at a sharp bend folds the line: keep the fused one
+    if new.is_simple and not line.is_simple and not old.is_ring:
+        # a shift where the spliced line zig-zags (a fused piece ending beside the prior's stretch) turns its
+        # normals and folds the line: the points left behind the way so far along the old line are dropped
+        line = LineString(forward_only(xy, old, cfg.backtrack_m))
+    if new.is_simple and not line.is_simple:  # still folded (a sharp bend): keep the fused line
         return new, {"refined_share": 0.0, "refined_median_m": 0.0}
     moved = inside & (np.abs(full) > 0)
     return line, {"refined_share": round(float(moved.sum() / inside.sum()), 3),
