@@ -3,7 +3,8 @@
 For every model with a checkpoint (and copy-the-prior, which needs none) and every bias set, the
 val split's frames (three AV2 logs + the Lanelet2 map, never seen in training; same frames for
 every set, priors seeded per set) are scored with the chamfer-AP evaluator. Also: PACE per-class
-IoU (reliable / erroneous / empty) against the Eq. 2 labels of the same frames, and model
+IoU (reliable / erroneous / empty) against the strict Eq. 2 labels of the same frames and against the nightly
+recipe's tolerant training labels (ignore band left out), and model
 inference frames/s in the same run. Prints markdown tables; --json-out writes everything.
 
 Model names are those of changedet.frames.model_zoo, so the ablations are scored too: the PriorMaskMap
@@ -36,27 +37,37 @@ from changedet.bench.model import WEIGHTS_DIR, BenchConfig, score_set, summary_r
 from changedet.frames.model_zoo import PMM_ABLATIONS, canonical_name, is_pgmapnet, load_network, network_grid
 from changedet.synth.dataset import EVAL_BIASES, build_split, collate
 from changedet.synth.pg_inputs import split_worlds, with_pg_inputs
-from changedet.training import RunConfig
+from changedet.training import RECIPES, RunConfig
 from models.bev import DEFAULT_GRID
-from models.pace import EMPTY, ERRONEOUS, RELIABLE, pace_labels
+from models.pace import EMPTY, ERRONEOUS, IGNORE, RELIABLE, pace_labels, tolerant_pace_labels
 
 PACE_NAMES = {RELIABLE: "reliable", ERRONEOUS: "erroneous", EMPTY: "empty"}
 
 
+NIGHTLY = RECIPES["nightly"]  # its training labels: the tolerant IoU below scores every model against them
+
+
 @torch.no_grad()
-def pace_iou(model, fs, batch_size: int = 8) -> dict[str, float]:
-    """Per-class IoU of the PACE argmax against Eq. 2 labels (GT raster vs the prior the model saw)."""
-    inter = torch.zeros(3)
-    union = torch.zeros(3)
+def pace_iou(model, fs, batch_size: int = 8) -> dict[str, dict[str, float]]:
+    """Per-class IoU of the PACE argmax against the labels of the GT raster vs the prior the model saw:
+    {"strict": Eq. 2, "tolerant": the nightly recipe's training labels (a prior cell within its tolerance of a
+    true line is reliable; cells of the ignore band count in neither the intersection nor the union)}."""
+    tol = (NIGHTLY.pace_tolerance_cells, NIGHTLY.pace_ignore_cells)
+    inter = {k: torch.zeros(3) for k in ("strict", "tolerant")}
+    union = {k: torch.zeros(3) for k in ("strict", "tolerant")}
     for a in range(0, len(fs), batch_size):
         batch = collate([fs.sample(i) for i in range(a, min(len(fs), a + batch_size))])
         out = model(batch)
         pred = out["pace_logits"].argmax(1)  # (B, H, W)
-        lab = pace_labels(batch["gt_raster"], out["prior_raster_used"])  # (B, H, W)
-        for k in range(3):
-            inter[k] += ((pred == k) & (lab == k)).sum()
-            union[k] += ((pred == k) | (lab == k)).sum()
-    return {PACE_NAMES[k]: round(float(inter[k] / union[k].clamp(min=1)), 3) for k in range(3)}
+        labels = {"strict": pace_labels(batch["gt_raster"], out["prior_raster_used"]),
+                  "tolerant": tolerant_pace_labels(batch["gt_raster"], out["prior_raster_used"], *tol)}  # (B, H, W)
+        for name, lab in labels.items():
+            scored = lab != IGNORE
+            for k in range(3):
+                inter[name][k] += ((pred == k) & (lab == k)).sum()
+                union[name][k] += (((pred == k) | (lab == k)) & scored).sum()
+    return {name: {PACE_NAMES[k]: round(float(inter[name][k] / union[name][k].clamp(min=1)), 3) for k in range(3)}
+            for name in inter}
 
 
 def main() -> None:
@@ -139,11 +150,12 @@ def main() -> None:
             print(f"| {n} | " + " | ".join(flags) + f" | {row['divider']} | {row['ped_crossing']} | "
                   f"{row['boundary']} | {row['mAP']} |")
     if results["pace_iou"]:
-        print("\n### PACE IoU against Eq. 2 labels\n\n| model | bias | reliable | erroneous | empty |\n"
-              "| --- | --- | --- | --- | --- |")
+        print("\n### PACE IoU against Eq. 2 labels (strict) and the nightly recipe's tolerant labels\n\n"
+              "| model | bias | labels | reliable | erroneous | empty |\n| --- | --- | --- | --- | --- | --- |")
         for name, per_bias in results["pace_iou"].items():
-            for bias, iou in per_bias.items():
-                print(f"| {name} | {bias} | {iou['reliable']} | {iou['erroneous']} | {iou['empty']} |")
+            for bias, by_labels in per_bias.items():
+                for kind, iou in by_labels.items():
+                    print(f"| {name} | {bias} | {kind} | {iou['reliable']} | {iou['erroneous']} | {iou['empty']} |")
     if results["frames_per_s"]:
         print("\n### Inference speed (frames/s, batch 8, 1 thread, this run)\n\n| model | frames/s |\n| --- | --- |")
         for name, v in results["frames_per_s"].items():
