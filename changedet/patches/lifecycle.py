@@ -8,10 +8,11 @@ Statuses (sql/migrations/001_initial.sql):
 Applying writes the map version (`mapstore.versioning.apply_ops`), the patch's status and version,
 and resets the evidence of the patch's tiles (`changedet.decide.reset_tiles`: they become
 `patched`) in ONE transaction; the patch's tiles are its group's and every tile its operations move
-(`changedet.patches.moved`: a re-drawn divider's changed stretch can reach into a tile the drives had not
-flagged, and the evidence there was judged against the old geometry). Rolling back restores the live set from before the patch exactly
-(`mapstore.versioning.rollback` when the patch is the latest version, `revert` otherwise) and
-resets the tiles' evidence again, because it was gathered against the patched prior.
+(`changedet.patches.moved`: a re-drawn divider's changed stretch can reach into a tile the drives had
+not flagged, and the evidence there was judged against the old geometry). Rolling back restores the
+live set from before the patch exactly (`mapstore.versioning.rollback` when the patch is the latest
+version, `revert` otherwise) and resets the same tiles' evidence again, because it was gathered
+against the patched prior.
 """
 
 from __future__ import annotations
