@@ -228,9 +228,10 @@ def nightly(db: str, logs: str, runner: str = "thread", workers: int | None = No
 
 
 def _patch_tiles(store, patch_id: str) -> list[int]:
-    from changedet.patches.lifecycle import load_patch
+    """The tiles whose prior an applied patch changed: its group's and those its ops move (`reset_set`)."""
+    from changedet.patches.lifecycle import load_patch, reset_set
 
-    return load_patch(store, patch_id).tiles
+    return reset_set(load_patch(store, patch_id))
 
 
 def run_nightly(db: str | Path, logs: str | Path, runner: str = "thread", workers: int | None = None,
