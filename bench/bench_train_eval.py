@@ -49,12 +49,18 @@ NIGHTLY = RECIPES["nightly"]  # its training labels: the tolerant IoU below scor
 
 @torch.no_grad()
 def pace_iou(model, fs, batch_size: int = 8) -> dict[str, dict[str, float]]:
-    """Per-class IoU of the PACE argmax against the labels of the GT raster vs the prior the model saw:
-    {"strict": Eq. 2, "tolerant": the nightly recipe's training labels (a prior cell within its tolerance of a
-    true line is reliable; cells of the ignore band count in neither the intersection nor the union)}."""
+    """Per-class IoU of the PACE argmax against the labels of the GT raster vs the prior the model saw, and the
+    erroneous class's precision and recall: {"strict": Eq. 2, "tolerant": the nightly recipe's training labels
+    (a prior cell within its tolerance of a true line is reliable; cells of the ignore band count in neither the
+    intersection nor the union)}. "strict" also has "missed_in_band": the share of the strict erroneous cells the
+    argmax misses that the tolerant labels do not call erroneous (within tolerance + ignore of the other line)."""
     tol = (NIGHTLY.pace_tolerance_cells, NIGHTLY.pace_ignore_cells)
-    inter = {k: torch.zeros(3) for k in ("strict", "tolerant")}
-    union = {k: torch.zeros(3) for k in ("strict", "tolerant")}
+    kinds = ("strict", "tolerant")
+    inter = {k: torch.zeros(3) for k in kinds}
+    union = {k: torch.zeros(3) for k in kinds}
+    pred_err = {k: torch.zeros(()) for k in kinds}  # cells called erroneous, of the scored ones
+    lab_err = {k: torch.zeros(()) for k in kinds}  # cells labelled erroneous
+    missed = torch.zeros(2)  # strict erroneous cells missed, of them not erroneous under the tolerant labels
     for a in range(0, len(fs), batch_size):
         batch = collate([fs.sample(i) for i in range(a, min(len(fs), a + batch_size))])
         out = model(batch)
@@ -66,8 +72,18 @@ def pace_iou(model, fs, batch_size: int = 8) -> dict[str, dict[str, float]]:
             for k in range(3):
                 inter[name][k] += ((pred == k) & (lab == k)).sum()
                 union[name][k] += (((pred == k) | (lab == k)) & scored).sum()
-    return {name: {PACE_NAMES[k]: round(float(inter[name][k] / union[name][k].clamp(min=1)), 3) for k in range(3)}
-            for name in inter}
+            pred_err[name] += ((pred == ERRONEOUS) & scored).sum()
+            lab_err[name] += (lab == ERRONEOUS).sum()
+        miss = (labels["strict"] == ERRONEOUS) & (pred != ERRONEOUS)
+        missed += torch.stack([miss.sum(), (miss & (labels["tolerant"] != ERRONEOUS)).sum()]).float()
+    scores: dict[str, dict[str, float]] = {}
+    for name in kinds:
+        tp = inter[name][ERRONEOUS]
+        scores[name] = {PACE_NAMES[k]: round(float(inter[name][k] / union[name][k].clamp(min=1)), 3) for k in range(3)}
+        scores[name] |= {"err_precision": round(float(tp / pred_err[name].clamp(min=1)), 3),
+                         "err_recall": round(float(tp / lab_err[name].clamp(min=1)), 3)}
+    scores["strict"]["missed_in_band"] = round(float(missed[1] / missed[0].clamp(min=1)), 3)
+    return scores
 
 
 def main() -> None:
@@ -151,11 +167,13 @@ def main() -> None:
                   f"{row['boundary']} | {row['mAP']} |")
     if results["pace_iou"]:
         print("\n### PACE IoU against Eq. 2 labels (strict) and the nightly recipe's tolerant labels\n\n"
-              "| model | bias | labels | reliable | erroneous | empty |\n| --- | --- | --- | --- | --- | --- |")
+              "| model | bias | labels | reliable | erroneous | empty | erroneous precision / recall | "
+              "strict erroneous missed within the band |\n| --- | --- | --- | --- | --- | --- | --- | --- |")
         for name, per_bias in results["pace_iou"].items():
             for bias, by_labels in per_bias.items():
                 for kind, iou in by_labels.items():
-                    print(f"| {name} | {bias} | {kind} | {iou['reliable']} | {iou['erroneous']} | {iou['empty']} |")
+                    print(f"| {name} | {bias} | {kind} | {iou['reliable']} | {iou['erroneous']} | {iou['empty']} | "
+                          f"{iou['err_precision']} / {iou['err_recall']} | {iou.get('missed_in_band', '-')} |")
     if results["frames_per_s"]:
         print("\n### Inference speed (frames/s, batch 8, 1 thread, this run)\n\n| model | frames/s |\n| --- | --- |")
         for name, v in results["frames_per_s"].items():
