@@ -53,7 +53,9 @@ def pace_iou(model, fs, batch_size: int = 8) -> dict[str, dict[str, float]]:
     erroneous class's precision and recall: {"strict": Eq. 2, "tolerant": the nightly recipe's training labels
     (a prior cell within its tolerance of a true line is reliable; cells of the ignore band count in neither the
     intersection nor the union)}. "strict" also has "missed_in_band": the share of the strict erroneous cells the
-    argmax misses that the tolerant labels do not call erroneous (within tolerance + ignore of the other line)."""
+    argmax misses that the tolerant labels do not call erroneous (within tolerance + ignore of the other line),
+    and "label_ceiling": the strict erroneous IoU of the tolerant labels themselves with the ignore band called
+    erroneous (the best a PACE that learnt those labels exactly could score)."""
     tol = (NIGHTLY.pace_tolerance_cells, NIGHTLY.pace_ignore_cells)
     kinds = ("strict", "tolerant")
     inter = {k: torch.zeros(3) for k in kinds}
@@ -61,6 +63,7 @@ def pace_iou(model, fs, batch_size: int = 8) -> dict[str, dict[str, float]]:
     pred_err = {k: torch.zeros(()) for k in kinds}  # cells called erroneous, of the scored ones
     lab_err = {k: torch.zeros(()) for k in kinds}  # cells labelled erroneous
     missed = torch.zeros(2)  # strict erroneous cells missed, of them not erroneous under the tolerant labels
+    ceiling = torch.zeros(2)  # strict erroneous intersection, union of the tolerant labels (ignore -> erroneous)
     for a in range(0, len(fs), batch_size):
         batch = collate([fs.sample(i) for i in range(a, min(len(fs), a + batch_size))])
         out = model(batch)
@@ -76,6 +79,9 @@ def pace_iou(model, fs, batch_size: int = 8) -> dict[str, dict[str, float]]:
             lab_err[name] += (lab == ERRONEOUS).sum()
         miss = (labels["strict"] == ERRONEOUS) & (pred != ERRONEOUS)
         missed += torch.stack([miss.sum(), (miss & (labels["tolerant"] != ERRONEOUS)).sum()]).float()
+        learnt = (labels["tolerant"] == ERRONEOUS) | (labels["tolerant"] == IGNORE)
+        strict_err = labels["strict"] == ERRONEOUS
+        ceiling += torch.stack([(learnt & strict_err).sum(), (learnt | strict_err).sum()]).float()
     scores: dict[str, dict[str, float]] = {}
     for name in kinds:
         tp = inter[name][ERRONEOUS]
@@ -83,6 +89,7 @@ def pace_iou(model, fs, batch_size: int = 8) -> dict[str, dict[str, float]]:
         scores[name] |= {"err_precision": round(float(tp / pred_err[name].clamp(min=1)), 3),
                          "err_recall": round(float(tp / lab_err[name].clamp(min=1)), 3)}
     scores["strict"]["missed_in_band"] = round(float(missed[1] / missed[0].clamp(min=1)), 3)
+    scores["strict"]["label_ceiling"] = round(float(ceiling[0] / ceiling[1].clamp(min=1)), 3)
     return scores
 
 
@@ -168,12 +175,14 @@ def main() -> None:
     if results["pace_iou"]:
         print("\n### PACE IoU against Eq. 2 labels (strict) and the nightly recipe's tolerant labels\n\n"
               "| model | bias | labels | reliable | erroneous | empty | erroneous precision / recall | "
-              "strict erroneous missed within the band |\n| --- | --- | --- | --- | --- | --- | --- | --- |")
+              "strict erroneous missed within the band | strict erroneous IoU of the tolerant labels |\n"
+              "| --- | --- | --- | --- | --- | --- | --- | --- | --- |")
         for name, per_bias in results["pace_iou"].items():
             for bias, by_labels in per_bias.items():
                 for kind, iou in by_labels.items():
                     print(f"| {name} | {bias} | {kind} | {iou['reliable']} | {iou['erroneous']} | {iou['empty']} | "
-                          f"{iou['err_precision']} / {iou['err_recall']} | {iou.get('missed_in_band', '-')} |")
+                          f"{iou['err_precision']} / {iou['err_recall']} | {iou.get('missed_in_band', '-')} | "
+                          f"{iou.get('label_ceiling', '-')} |")
     if results["frames_per_s"]:
         print("\n### Inference speed (frames/s, batch 8, 1 thread, this run)\n\n| model | frames/s |\n| --- | --- |")
         for name, v in results["frames_per_s"].items():
