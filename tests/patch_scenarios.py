@@ -160,3 +160,10 @@ def write_element_views(store: MapStore, element_id: str, logs: dict[str, float]
     store.con.executemany("INSERT INTO element_traversals (region, tile_id, element_id, log_id, seen_m, missing_m) "
                           "VALUES (?, ?, ?, ?, ?, ?)",
                           [(REGION, tile, element_id, lid, seen_m, miss) for lid, miss in logs.items()])
+
+
+def add_votes(store, tile: int, logs: list[str], err: float, when) -> None:
+    """Per-(tile, log) summaries: err 40 of 440 occupied votes "changed" (DecisionConfig), err 0.5 does not."""
+    for k, log in enumerate(logs):
+        store.con.execute("INSERT INTO tile_traversals (region, tile_id, log_id, cells_observed, prior_occupied, err_mass, rel_mass, observed_at) VALUES (?, ?, ?, 4000, 600, ?, 400.0, ?)",
+                          [REGION, tile, log, err, when + timedelta(minutes=k)]).fetchall()

@@ -70,17 +70,10 @@ def assert_in_sync(store) -> list[tuple]:
     return want
 
 
-def add_votes(store, tile: int, logs: list[str], err: float, when) -> None:
-    """Per-(tile, log) summaries: err 40 of 440 occupied votes "changed" (DecisionConfig), err 0.5 does not."""
-    for k, log in enumerate(logs):
-        store.con.execute("INSERT INTO tile_traversals (region, tile_id, log_id, cells_observed, prior_occupied, err_mass, rel_mass, observed_at) VALUES (?, ?, ?, 4000, 600, ?, 400.0, ?)",
-                          [S.REGION, tile, log, err, when + timedelta(minutes=k)]).fetchall()
-
-
 def test_decisions_fill_the_table_with_wgs84_bounds_and_drop_tiles_that_change_back(store):
     S.crosswalk_deleted(store)  # S.TILE: 3 votes; S.set_tile already made it changed and synced
-    add_votes(store, FAR_TILE, ["far0", "far1", "far2"], 40.0, S.NOW)
-    add_votes(store, int(tiles.tile_id(5, 5)), ["quiet0"], 0.5, S.NOW)
+    S.add_votes(store, FAR_TILE, ["far0", "far1", "far2"], 40.0, S.NOW)
+    S.add_votes(store, int(tiles.tile_id(5, 5)), ["quiet0"], 0.5, S.NOW)
     decide.decide_tiles(store, S.REGION)
     sql_files.install_views(store.con)
     changed = assert_in_sync(store)
@@ -91,22 +84,22 @@ def test_decisions_fill_the_table_with_wgs84_bounds_and_drop_tiles_that_change_b
         assert (r[9], r[10], r[11], r[12]) == tuple(float(v) for v in tiles.tile_bounds(np.int64(r[1])))
 
     # newer traversals see FAR_TILE unchanged: it leaves the table in the same decision
-    add_votes(store, FAR_TILE, [f"far-new{k}" for k in range(6)], 0.0, S.NOW + timedelta(days=1))
+    S.add_votes(store, FAR_TILE, [f"far-new{k}" for k in range(6)], 0.0, S.NOW + timedelta(days=1))
     decide.decide_tiles(store, S.REGION)
     assert [r[1] for r in assert_in_sync(store)] == [S.TILE]
     assert store.con.execute("SELECT state FROM tile_state WHERE tile_id = ?", [FAR_TILE]).fetchone()[0] != "changed"
 
 
 def test_evidence_reset_marks_patched_and_new_evidence_makes_it_changed_again(store):
-    add_votes(store, FAR_TILE, ["a", "b", "c"], 40.0, S.NOW)
+    S.add_votes(store, FAR_TILE, ["a", "b", "c"], 40.0, S.NOW)
     decide.decide_tiles(store, S.REGION)
     assert decide.reset_tiles(store, S.REGION, [FAR_TILE]) == 1
     (r,) = assert_in_sync(store)
     assert (r[1], r[4], r[5], r[6]) == (FAR_TILE, "patched", None, 0)
-    add_votes(store, int(tiles.tile_id(1, 1)), ["q"], 0.5, S.NOW)
+    S.add_votes(store, int(tiles.tile_id(1, 1)), ["q"], 0.5, S.NOW)
     decide.decide_tiles(store, S.REGION)  # FAR_TILE has no evidence left: stays patched
     assert [(r[1], r[4]) for r in assert_in_sync(store)] == [(FAR_TILE, "patched")]
-    add_votes(store, FAR_TILE, ["d", "e", "f"], 40.0, S.NOW + timedelta(days=2))
+    S.add_votes(store, FAR_TILE, ["d", "e", "f"], 40.0, S.NOW + timedelta(days=2))
     decide.decide_tiles(store, S.REGION)
     assert [(r[1], r[4]) for r in assert_in_sync(store)] == [(FAR_TILE, "changed")]
 
@@ -124,7 +117,7 @@ def test_patch_apply_and_rollback_keep_the_table_in_sync(store):
 
 
 def test_a_failed_transaction_leaves_tile_state_and_the_table_untouched(store):
-    add_votes(store, FAR_TILE, ["a", "b", "c"], 40.0, S.NOW)
+    S.add_votes(store, FAR_TILE, ["a", "b", "c"], 40.0, S.NOW)
     decide.decide_tiles(store, S.REGION)
     before = (rows(store, "SELECT * FROM tile_state"), rows(store, "SELECT * FROM changed_tile_state"))
     with pytest.raises(RuntimeError, match="boom"), store.transaction():
@@ -187,11 +180,11 @@ def test_changed_tiles_queries_read_only_the_small_table(store):
 def test_several_writers_in_one_transaction_as_a_night_runs_them(store):
     """night.update_region decides, applies patches (reset_tiles) and may decide again in one transaction:
     the table is rewritten several times with the same keys before the commit."""
-    add_votes(store, FAR_TILE, ["a", "b", "c"], 40.0, S.NOW)
+    S.add_votes(store, FAR_TILE, ["a", "b", "c"], 40.0, S.NOW)
     with store.transaction():
         decide.decide_tiles(store, S.REGION)
         decide.reset_tiles(store, S.REGION, [FAR_TILE])
-        add_votes(store, FAR_TILE, ["d", "e", "f"], 40.0, S.NOW + timedelta(days=1))
+        S.add_votes(store, FAR_TILE, ["d", "e", "f"], 40.0, S.NOW + timedelta(days=1))
         decide.decide_tiles(store, S.REGION)
         decide.reset_tiles(store, S.REGION, [FAR_TILE])
     assert [(r[1], r[4]) for r in assert_in_sync(store)] == [(FAR_TILE, "patched")]

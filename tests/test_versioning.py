@@ -177,21 +177,13 @@ def test_patch_life_cycle_guards_and_rollback(store):
         apply_patch(store, "Pother")
 
 
-def _stale_votes(store: MapStore, tile: int, logs: list[str]) -> None:
-    """Per-(tile, log) summaries that vote "changed" (err 40 of 440), judged against the prior before a patch."""
-    for log in logs:
-        store.con.execute("INSERT INTO tile_traversals (region, tile_id, log_id, cells_observed, prior_occupied, "
-                          "err_mass, rel_mass, observed_at) VALUES (?, ?, ?, 4000, 600, 40.0, 400.0, ?)",
-                          [S.REGION, tile, log, S.NOW]).fetchall()
-
-
 def test_a_patch_resets_every_tile_its_ops_move_not_only_its_group(store):
     # d1 (y = 17, x -50..150) re-striped 1 m over x 30..70: its group is tile (0, 0), but the moved stretch runs
     # 20 m into tile (1, 0); west of x 30 the new line is the old one within 5 cm (a re-estimate, not a move)
     new = LineString([(-50, 17.05), (25, 17.0), (30, 18), (70, 18), (75, 17.0), (150, 16.95)])
     east, west = int(tiles.tile_id(1, 0)), int(tiles.tile_id(-1, 0))
-    _stale_votes(store, east, ["a", "b"])
-    _stale_votes(store, west, ["a", "b"])
+    S.add_votes(store, east, ["a", "b"], 40.0, S.NOW)  # judged against the prior before the patch
+    S.add_votes(store, west, ["a", "b"], 40.0, S.NOW)
     p = Patch("Pmove", S.REGION, [S.TILE], [Op("replace", "d1", 0, geom=new, old_geom=S.D1,
                                                base_hash=h(store, "d1"), evidence={"support": 3})],
               {"base_version": 1, "logs": [], "evidence": {}}, 0.8, status="approved")
