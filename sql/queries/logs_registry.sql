@@ -1,2 +1,3 @@
--- Every log the registry knows, ingested or quarantined (changedet.night.discover_logs skips them).
-SELECT log_id, status, region, reason FROM logs ORDER BY log_id;
+-- Every log the registry knows, ingested or quarantined (changedet.night.discover_logs skips them, except a
+-- quarantined log whose files changed since its fingerprint was taken).
+SELECT log_id, status, region, reason, fingerprint FROM logs ORDER BY log_id;
