@@ -1,6 +1,8 @@
 """One night of the pipeline as plain functions (the Prefect flow `flows.nightly` only orchestrates them).
 
-    discover_logs   new log folders under the logs root, minus the registry (ingested or quarantined)
+    discover_logs   new log folders under the logs root, minus the registry (ingested or quarantined), plus the
+                    quarantined logs whose files changed since they were judged (their fingerprint differs)
+    register_discovery  the writer's first step: release the changed quarantined logs, register the unreadable ones
     run_log         one log -> its evidence (changedet.evidence.process.process_log), or a quarantine verdict for a
                     log that is bad for good (LogError); pure, runs in parallel workers
     merge_results   the single writer: each log's evidence with its registry row in one transaction
@@ -39,6 +41,7 @@ import sql as sql_files
 from changedet.decide import DecisionConfig, decide_tiles, default_decision
 from changedet.evidence.ingest import IngestMeta, ingest_traversal
 from changedet.evidence.process import process_log
+from changedet.evidence.registry import QUARANTINED, log_fingerprint, release_logs
 from changedet.evidence.traversal import EvidenceConfig, TraversalEvidence
 from changedet.frames.logs import META_FILE, REAL_SENSOR_KINDS, LogError, read_log
 from changedet.frames.network import InferConfig
@@ -80,6 +83,7 @@ class PendingLog:
     region: str
     observed_at: datetime  # the log's start time (UTC), what the decisions' decay counts from
     sensor_kind: str = ""  # meta.json's sensor_kind (real sensor data or simulated)
+    fingerprint: str = ""  # its files when discovered (changedet.evidence.registry.log_fingerprint)
 
 
 @dataclass
@@ -89,6 +93,8 @@ class Discovery:
     failed: list[tuple[str, str, str]]  # (log id, region, reason): cannot be processed now (unknown region)
     known: int  # log folders already in the registry
     found: int  # log folders under the root
+    retried: list[str] = field(default_factory=list)  # quarantined logs whose files changed: judged again now
+    fingerprints: dict[str, str] = field(default_factory=dict)  # log id -> its files' fingerprint when discovered
 
 
 @dataclass
@@ -105,6 +111,7 @@ class LogResult:
     seconds: float = 0.0
     reason: str = ""
     sensor_kind: str = ""
+    fingerprint: str = ""  # the log's files when discovered (kept with a quarantine verdict)
 
 
 @dataclass
@@ -143,23 +150,30 @@ def _start_time(meta: dict) -> datetime:
 
 
 def discover_logs(store, logs_root: str | Path) -> Discovery:
-    """Log folders under `logs_root` that the registry does not know yet.
+    """Log folders under `logs_root` that the registry does not know yet, and the quarantined ones whose files
+    changed since they were quarantined (`Discovery.retried`; their fingerprint differs from the registry's).
 
     Every non-hidden sub-folder is a log. One whose meta.json cannot be read is quarantined (with
     `read_log`'s reason); one for a region the store does not have fails for now (it is not the
-    log's fault, and it is retried on the next run). ValueError when the root is missing."""
+    log's fault, and it is retried on the next run). Writes nothing (`register_discovery` does).
+    ValueError when the root is missing."""
     root = Path(logs_root)
     if not root.is_dir():
         raise ValueError(f"logs folder {root} does not exist")
-    known = {r[0] for r in store.con.execute(sql_files.query("logs_registry")).fetchall()}
+    known = {r[0]: (r[1], r[4]) for r in store.con.execute(sql_files.query("logs_registry")).fetchall()}
     regions = {r.name for r in store.regions()}
     folders = sorted(p for p in root.iterdir() if p.is_dir() and not p.name.startswith("."))
-    pending, quarantine, failed = [], [], []
+    pending, quarantine, failed, retried, prints = [], [], [], [], {}
     n_known = 0
     for p in folders:
+        fp = log_fingerprint(p)
         if p.name in known:
-            n_known += 1
-            continue
+            status, old_fp = known[p.name]
+            if not (status == QUARANTINED and old_fp is not None and old_fp != fp):
+                n_known += 1
+                continue
+            retried.append(p.name)  # its files changed since it was quarantined: judge it again
+        prints[p.name] = fp
         try:
             meta = json.loads((p / META_FILE).read_text())
             region, start, kind = str(meta["region"]), _start_time(meta), str(meta.get("sensor_kind", ""))
@@ -177,8 +191,17 @@ def discover_logs(store, logs_root: str | Path) -> Discovery:
             failed.append((p.name, region, (f"log {p.name}: region {region!r} is not in the store "
                                            f"(import its map first); will be retried")))
             continue
-        pending.append(PendingLog(p.name, str(p), region, start, kind))
-    return Discovery(pending, quarantine, failed, n_known, len(folders))
+        pending.append(PendingLog(p.name, str(p), region, start, kind, fp))
+    return Discovery(pending, quarantine, failed, n_known, len(folders), retried, prints)
+
+
+def register_discovery(store, disc: Discovery) -> None:
+    """The writer's part of discovery: release the quarantined logs whose files changed (`Discovery.retried`:
+    processed again now, so a crash before their merge leaves them new for the next run) and register the logs
+    whose metadata cannot be read as quarantined, with their fingerprints."""
+    release_logs(store, disc.retried)
+    for log_id, region, reason in disc.quarantine:
+        quarantine_log(store, log_id, region, reason, fingerprint=disc.fingerprints.get(log_id))
 
 
 # ---------------------------------------------------------------- one log (worker side)
@@ -204,7 +227,7 @@ def run_log(prior: PriorSnapshot, log: PendingLog, source, evidence_config: Evid
         ev = process_log(prior, log.path, source, evidence_config, infer_config)
     except LogError as e:
         return LogResult(log.log_id, log.region, "quarantined", reason=str(e), seconds=time.perf_counter() - t0,
-                         sensor_kind=log.sensor_kind)
+                         sensor_kind=log.sensor_kind, fingerprint=log.fingerprint)
     return LogResult(log.log_id, log.region, "processed", evidence=ev, observed_at=log.observed_at,
                      checksum=log_digest(log.path), frames=ev.frames, seconds=time.perf_counter() - t0,
                      sensor_kind=log.sensor_kind)
@@ -213,18 +236,21 @@ def run_log(prior: PriorSnapshot, log: PendingLog, source, evidence_config: Evid
 # ---------------------------------------------------------------- the single writer
 
 
-def quarantine_log(store, log_id: str, region: str, reason: str, frames: int | None = None) -> None:
-    """Register a log as quarantined with its reason (a log already registered keeps its row)."""
+def quarantine_log(store, log_id: str, region: str, reason: str, frames: int | None = None,
+                   fingerprint: str | None = None) -> None:
+    """Register a log as quarantined with its reason and its files' fingerprint when it was discovered (a log
+    already registered keeps its row). A log without a fingerprint is retried only by hand (`changedet logs retry`)."""
     with store.transaction():
         store.con.execute(sql_files.query("logs_quarantine"),
-                          {"log_id": log_id, "region": region, "reason": reason, "frames": frames})
+                          {"log_id": log_id, "region": region, "reason": reason, "frames": frames,
+                           "fingerprint": fingerprint or None})
 
 
 def merge_result(store, r: LogResult) -> LogOutcome:
     """One log into the store: its evidence with its registry row in one transaction (changedet.evidence.ingest),
     or, for a quarantine verdict, its registry row with the reason."""
     if r.status == "quarantined":
-        quarantine_log(store, r.log_id, r.region, r.reason)
+        quarantine_log(store, r.log_id, r.region, r.reason, fingerprint=r.fingerprint)
         return LogOutcome(r.log_id, r.region, "quarantined", r.reason, seconds=r.seconds, sensor_kind=r.sensor_kind)
     res = ingest_traversal(store, r.region, r.log_id, r.evidence, IngestMeta(r.observed_at, r.checksum))
     return LogOutcome(r.log_id, r.region, res.status, res.reason, r.frames, res.cells, res.tiles,
@@ -385,6 +411,7 @@ def build_report(run: dict[str, Any], discovery: Discovery, outcomes: list[LogOu
     return {
         "run": run,
         "logs": {"found": discovery.found, "already_known": discovery.known, "new": len(outcomes), **by,
+                 "retried": len(discovery.retried),
                  "frames": sum(o.frames for o in outcomes if o.status == "ingested"),
                  "real_frames": sum(o.frames for o in outcomes
                                     if o.status == "ingested" and o.sensor_kind in REAL_SENSOR_KINDS),
@@ -393,6 +420,11 @@ def build_report(run: dict[str, Any], discovery: Discovery, outcomes: list[LogOu
         "regions": regions,
         "timings_s": {k: round(v, 3) for k, v in timings.items()},
     }
+
+
+def _md_cell(text: str) -> str:
+    """Text for one Markdown table cell: whole (never cut), pipes escaped, on one line."""
+    return " ".join(str(text).split()).replace("|", "\\|")
 
 
 def report_markdown(report: dict[str, Any]) -> str:
@@ -427,7 +459,7 @@ def report_markdown(report: dict[str, Any]) -> str:
             for p in reg["patches"]:
                 ops = p["ops"]
                 lines.append(f"| `{p['patch_id']}` | {p['status']} | {ops['add']}/{ops['retire']}/{ops['replace']} "
-                             f"| {p['support']} | {p['confidence']} | {'; '.join(p['reasons'])[:300]} |")
+                             f"| {p['support']} | {p['confidence']} | {_md_cell('; '.join(p['reasons']))} |")
             lines.append("")
         for v in reg["versions_created"]:
             lines.append(f"- new map version {v['version']} ({v['kind']}): {v['note']}")
@@ -467,6 +499,7 @@ __all__ = [
     "quarantine_log",
     "region_report",
     "regions_to_update",
+    "register_discovery",
     "report_markdown",
     "run_log",
     "stream_merge",

@@ -177,11 +177,11 @@ def nightly(db: str, logs: str, runner: str = "thread", workers: int | None = No
         config = night.NightConfig.for_source(source.name, auto_apply=auto_apply)  # decisions fit the source's noise
         if isinstance(source, ModelFrameSource):
             source.check()  # a missing checkpoint fails the run before any log is touched
-        for log_id, region, reason in disc.quarantine:
-            night.quarantine_log(store, log_id, region, reason)
+        night.register_discovery(store, disc)  # changed quarantined logs released, unreadable ones registered
         priors = {r: PriorSnapshot.from_store(store, r, context=source.needs_context) for r in regions}
         timings["discover"] = time.perf_counter() - t
-        _progress(f"nightly: {disc.found} log folders, {len(disc.pending)} new, {disc.known} already known")
+        _progress(f"nightly: {disc.found} log folders, {len(disc.pending)} new, {disc.known} already known"
+                  + (f" ({len(disc.retried)} quarantined with changed files, retried)" if disc.retried else ""))
         logger.info("%d log folders, %d new, %d already known", disc.found, len(disc.pending), disc.known)
 
         # process and merge overlap (ordered streaming): "process" is the stage's wall time, "merge" the

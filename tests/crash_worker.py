@@ -94,8 +94,7 @@ def run_night(db: str | Path, logs: str | Path, stage: Callable[[str, int], None
     with MapStore.open(db, wait_s=wait_s) as store:
         mark("discover", statement_count())
         disc = night.discover_logs(store, logs)
-        for log_id, region, reason in disc.quarantine:
-            night.quarantine_log(store, log_id, region, reason)
+        night.register_discovery(store, disc)
         priors = {r: PriorSnapshot.from_store(store, r) for r in sorted({p.region for p in disc.pending})}
         mark("process", statement_count())
         results = [night.run_log(priors[p.region], p, source, config.evidence, config.infer) for p in disc.pending]

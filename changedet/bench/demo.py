@@ -131,10 +131,6 @@ def _counter(status, what: str, total: int) -> Callable[[str], None]:
     return tick
 
 
-def _short(text: str, n: int = 90) -> str:
-    return text if len(text) <= n else text[: n - 3] + "..."
-
-
 def _table(title: str, columns: list[str], rows: list[list[Any]]) -> Table:
     t = Table(title=title, title_justify="left")
     for c in columns:
@@ -277,7 +273,7 @@ def _results(res: DemoResult, scenario, detected_after: list[set[int]], cfg: Dem
                       for s in states if s["state"] in ("changed", "patched", "suspect")]))
     con.print(_table("patches", ["patch", "status", "add/retire/replace", "support", "confidence", "vetting"],
                      [[p.patch_id, p.status, "/".join(str(v) for v in p.op_counts().values()),
-                       p.provenance.get("support"), f"{p.confidence:.2f}", _short("; ".join(p.reasons))]
+                       p.provenance.get("support"), f"{p.confidence:.2f}", "; ".join(p.reasons)]  # whole: the table wraps it
                       for p in patches]))
     con.print(_table("map versions", ["version", "kind", "note", "created"],
                      [[v["version"], v["kind"], v["note"], str(v["created_at"])[:19]] for v in versions]))

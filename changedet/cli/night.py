@@ -56,9 +56,66 @@ def simulate_cmd(db: Path = typer.Option(..., "--db", help="DuckDB store with th
                f"({info['frames']} frames) to {out}; ground truth in {info['ground_truth']}")
 
 
-logs_app = typer.Typer(help="Drive logs: bring real sensor logs into the pipeline's log format.", no_args_is_help=True)
+logs_app = typer.Typer(help="Drive logs: bring real sensor logs into the pipeline's log format; list the "
+                       "registry and release quarantined logs.", no_args_is_help=True)
 app.add_typer(logs_app, name="logs")
 LOG_IMPORT_FORMATS = ("av2",)
+LOG_STATES = ("ingested", "quarantined")  # logs.status (sql/migrations/001_initial.sql)
+
+
+@logs_app.command("list")
+def logs_list_cmd(db: Path = typer.Option(..., "--db", help="DuckDB store (opened read-only)."),
+                  status: Optional[str] = typer.Option(None, "--status", help="Only logs in this state: "
+                                                       "ingested or quarantined."),
+                  wait_s: float = typer.Option(10.0, "--wait", help="Seconds to wait while a flow holds the store."),
+                  as_json: bool = typer.Option(False, "--json", help="Machine-readable output.")) -> None:
+    """Every registered drive log with its state (ingested or quarantined) and the quarantine reason."""
+    from changedet.evidence.registry import list_logs
+    from mapstore.store import MapStore, StoreError
+
+    if status is not None and status not in LOG_STATES:
+        fail(f"--status must be one of {', '.join(LOG_STATES)}, got {status!r}")
+    try:
+        with MapStore.open(db, read_only=True, wait_s=wait_s) as store:
+            recs = list_logs(store, status)
+    except StoreError as e:
+        fail(str(e))
+    if as_json:
+        echo_json([r.to_dict() for r in recs])
+        return
+    for r in recs:
+        typer.echo(f"{r.log_id}  {r.region or '-'}  {r.status}" + (f"  {r.reason}" if r.reason else ""))
+    n_q = sum(r.status == "quarantined" for r in recs)
+    typer.echo(f"({len(recs)} log(s), {n_q} quarantined" + (f"; `changedet logs retry --db {db} LOG_ID` or --all "
+                                                            "releases them for the next run)" if n_q else ")"))
+
+
+@logs_app.command("retry")
+def logs_retry_cmd(log_ids: Optional[list[str]] = typer.Argument(None, metavar="[LOG_ID]...",
+                                                                  help="Quarantined logs to release."),
+                   db: Path = typer.Option(..., "--db", help="DuckDB store (writable)."),
+                   all_: bool = typer.Option(False, "--all", help="Release every quarantined log."),
+                   wait_s: Optional[float] = typer.Option(None, "--wait", help="Seconds to wait while another "
+                                                          "process holds the store."),
+                   as_json: bool = typer.Option(False, "--json", help="Machine-readable output.")) -> None:
+    """Release quarantined logs: the next `changedet run` processes them again (ingested logs stay as they are)."""
+    from changedet.evidence.registry import RegistryError, retry_logs
+    from mapstore.store import MapStore, StoreError
+
+    if bool(log_ids) == all_:
+        raise typer.BadParameter("give LOG_ID(s) or --all (not both)", param_hint="LOG_ID / --all")
+    if not db.is_file():
+        fail(f"no store at {db}")
+    try:
+        with MapStore.open(db, wait_s=wait_s) as store:
+            released = retry_logs(store, None if all_ else list(log_ids or []))
+    except (StoreError, RegistryError) as e:
+        fail(str(e))
+    if as_json:
+        echo_json({"db": str(db), "released": released})
+        return
+    typer.echo(f"released {len(released)} quarantined log(s)" + (f": {', '.join(released)}" if released else "")
+               + ("; the next `changedet run` processes them again" if released else ""))
 
 
 @logs_app.command("import")
@@ -146,13 +203,18 @@ def run_cmd(db: Path = typer.Option(..., "--db", help="DuckDB store (the flow is
     if report["logs"]["failed"]:
         fail(f"{report['logs']['failed']} log(s) failed (they are retried on the next run); see "
              f"{report['run']['report_files'][1]}")
+    lg = report["logs"]
+    if lg["new"] and lg["quarantined"] == lg["new"]:
+        fail(f"every new log ({lg['new']}) was quarantined, nothing ingested; `changedet logs list --db {db}` says "
+             f"why (fix the files: a changed log is retried on the next run)")
 
 
 def _print_run(report: dict) -> None:
     lg = report["logs"]
     typer.echo(f"logs: {lg['new']} new of {lg['found']} - ingested {lg['ingested']}, skipped {lg['skipped']}, "
                f"quarantined {lg['quarantined']}, failed {lg['failed']} ({lg['frames']} frames, "
-               f"{lg['real_frames']} from real sensor data)")
+               f"{lg['real_frames']} from real sensor data)"
+               + (f"; {lg['retried']} quarantined log(s) retried (files changed)" if lg.get("retried") else ""))
     for o in report["log_outcomes"]:
         if o["status"] in ("quarantined", "failed"):
             typer.echo(f"  {o['status']} {o['log_id']}: {o['reason']}")
@@ -164,7 +226,7 @@ def _print_run(report: dict) -> None:
         for p in reg["patches"]:
             ops = p["ops"]
             typer.echo(f"  patch {p['patch_id']} {p['status']}: +{ops['add']} -{ops['retire']} ~{ops['replace']}, "
-                       f"support {p['support']}; " + "; ".join(p["reasons"])[:200])
+                       f"support {p['support']}; " + "; ".join(p["reasons"]))  # whole reasons, never cut
         for e in reg["exports"]:
             typer.echo(f"  GeoJSON ({e['kind']} tiles, {e['features']} features): {e['path']}")
     typer.echo(f"report: {report['run']['report_files'][1]} ({report['timings_s']['total']:.1f} s)")
