@@ -13,7 +13,9 @@ file, the change-detection tables that `changedet` fills). DESIGN.md, "Storage".
   element whose content changed is retired at the new version and re-added); elements the
   import does not mention stay live, so a second archive extends a region. Re-importing
   identical content writes nothing and returns the current version. Lanes and SD roads are a
-  non-versioned layer, replaced by id.
+  non-versioned layer, replaced by id. A region with local edits (applied patches) takes a new
+  delivery only through a rebase (`mapstore.delivery`, `changedet.patches.rebase`); `import_result`
+  refuses it there, and treats content its base already holds as a no-op.
 """
 
 from __future__ import annotations
@@ -418,20 +420,19 @@ class MapStore:
         out = []
         for el in candidates:
             o = old.get(el.id)
-            same = (
-                o is not None
-                and o[0] == el.cls
-                and _canon_json(o[1]) == _canon_json(el.attrs)
-                and shapely.get_num_coordinates(o[2]) == shapely.get_num_coordinates(el.geom)
-                and bool(
-                    shapely.equals_exact(
-                        _normalised(o[2]), _normalised(el.geom), tolerance=SAME_GEOMETRY_TOL_M
-                    )
-                )
-            )
-            if not same:
+            if o is None or not self.same_content(MapElement(el.id, o[0], o[2], o[1]), el):
                 out.append(el)
         return out
+
+    @staticmethod
+    def same_content(a: MapElement, b: MapElement, tol_m: float = SAME_GEOMETRY_TOL_M) -> bool:
+        """Same class and attributes, and the same points within `tol_m` (polygon rings in either winding)."""
+        return (
+            a.cls == b.cls
+            and _canon_json(a.attrs) == _canon_json(b.attrs)
+            and shapely.get_num_coordinates(a.geom) == shapely.get_num_coordinates(b.geom)
+            and bool(shapely.equals_exact(_normalised(a.geom), _normalised(b.geom), tolerance=tol_m))
+        )
 
     @staticmethod
     def _check_import(result: ImportResult) -> None:
@@ -481,13 +482,11 @@ class MapStore:
         hashes = [self.element_hash(el) for el in result.elements]
         lane_hashes = {ln.id: self._lane_hash(ln) for ln in result.lanes}
         road_hashes = {r.id: self._road_hash(r) for r in result.sd_roads}
-        content_hash = _hash(
-            *sorted(f"{el.id}:{h}" for el, h in zip(result.elements, hashes)),
-            *sorted(f"L{k}:{v}" for k, v in lane_hashes.items()),
-            *sorted(f"S{k}:{v}" for k, v in road_hashes.items()),
-        )
+        content_hash = self.result_hash(result)
         with self.transaction():
             self.add_region(reg)
+            if self._guard_local_edits(reg.name, result):
+                return self.current_version(reg.name)
             live = self._live_hashes(reg.name)
             changed = [el for el, h in zip(result.elements, hashes) if live.get(el.id) != h]
             changed = self._really_changed(reg.name, changed)
@@ -511,6 +510,32 @@ class MapStore:
             self._upsert_lanes(reg.name, new_lanes, lane_hashes)
             self._upsert_roads(reg.name, new_roads, road_hashes)
         return v
+
+    @classmethod
+    def result_hash(cls, result: ImportResult) -> str:
+        """Content hash of an importer's result (elements, lanes, SD roads by id): map_versions.content_hash."""
+        return _hash(
+            *sorted(f"{el.id}:{cls.element_hash(el)}" for el in result.elements),
+            *sorted(f"L{ln.id}:{cls._lane_hash(ln)}" for ln in result.lanes),
+            *sorted(f"S{r.id}:{cls._road_hash(r)}" for r in result.sd_roads),
+        )
+
+    def _guard_local_edits(self, region: str, result: ImportResult) -> bool:
+        """True when the region has local edits (applied patches) and `result` changes nothing of its base (a
+        no-op); StoreError when it would change the base: only a rebase (`changedet.patches.rebase`) may write it,
+        an import by id would silently undo the patches. False when the region has no local edits."""
+        from mapstore import delivery
+
+        edits = delivery.local_edits(self, region)
+        if not edits:
+            return False
+        if delivery.diff_delivery(self, region, result).is_empty():
+            return True
+        raise StoreError(
+            f"import {result.source or '(unnamed)'}: region {region} has {len(edits)} locally edited element(s) "
+            f"(applied patches); import it with `changedet import` (changedet.patches.rebase.import_delivery), "
+            f"which rebases the patches onto the delivery"
+        )
 
     def _upsert_lanes(self, region: str, lanes: list[Lane], hashes: dict[str, str]) -> None:
         if not lanes:

@@ -13,7 +13,10 @@ import numpy as np
 
 from mapstore.versioning import Op
 
-PATCH_STATUSES = ("candidate", "approved", "needs_review", "rejected", "applied", "rolled_back")
+# 'conflict': applied, then a delivery changed its elements (changedet.patches.rebase); 'superseded': such a
+# conflict resolved in the delivery's favour (sql/migrations/007_patch_conflicts.sql).
+PATCH_STATUSES = ("candidate", "approved", "needs_review", "rejected", "applied", "rolled_back", "conflict",
+                  "superseded")
 PENDING = ("candidate", "needs_review", "approved")
 
 
