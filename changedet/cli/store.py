@@ -51,9 +51,13 @@ def _read_source(fmt: str, path: str, region: str, store, crs: Optional[str]):
 @app.command("init")
 def init_cmd(db: Path = typer.Option(..., "--db", help="DuckDB store file (created if missing)."),
              as_json: bool = typer.Option(False, "--json", help="Machine-readable output.")) -> None:
-    """Create (or migrate) a store: the prior map, its versions and the change-detection tables."""
+    """Create (or migrate) a store: the prior map, its versions and the change-detection tables.
+
+    An existing file is first read in full, read-only (`changedet store check`): a damaged one is refused and
+    left untouched."""
     from mapstore.store import MapStore, StoreError
 
+    _refuse_damaged(db)
     try:
         with MapStore.open(db) as store:
             info = {"db": str(db), "schema_version": store.schema_version(),
@@ -64,6 +68,22 @@ def init_cmd(db: Path = typer.Option(..., "--db", help="DuckDB store file (creat
         echo_json(info)
     else:
         typer.echo(f"store {db}: schema version {info['schema_version']}, {len(info['regions'])} region(s)")
+
+
+def _refuse_damaged(db: Path) -> None:
+    """Fail (one line) when an existing store file cannot be read in full; nothing is written to it."""
+    from mapstore.integrity import StoreCheckError, check_store
+
+    if not db.is_file() or db.stat().st_size == 0:
+        return  # a new store
+    try:
+        rep = check_store(db)
+    except StoreCheckError as e:
+        fail(str(e))
+    if not rep.ok:
+        more = f" (and {len(rep.problems) - 1} more)" if len(rep.problems) > 1 else ""
+        fail(f"store {db} is damaged, left untouched: {rep.problems[0]}{more}; `changedet store check --db {db}` "
+             f"lists what is wrong")
 
 
 @app.command("import")
@@ -77,16 +97,21 @@ def import_cmd(fmt: str = typer.Argument(..., metavar="FORMAT",
                crs: Optional[str] = typer.Option(None, "--crs", help="GeoJSON into a NEW region: its frame, "
                                                  "utm or tmerc, with the origin at the data's centroid."),
                as_json: bool = typer.Option(False, "--json", help="Machine-readable output.")) -> None:
-    """Import a map into a region as a new map version (identical content: no new version).
+    """Import a map into a region: a new delivery of its source becomes the region's base (a new version).
 
-    If the region already exists with another frame than the importer's, the data is reprojected into it.
-    An OSM extract gives the road layer (SD roads) only: a region with nothing else has no HD map yet, and
-    `changedet run` maps it from the drives with PGMapNet (README, "A region with no HD map yet")."""
+    Identical content is a no-op ("unchanged: ..."); content that repeats the region under other ids (the same file
+    under another name, an overlapping AV2 archive) adds nothing. Applied patches are rebased onto the delivery: a
+    patch whose elements it left alone is applied again, one whose elements it changed becomes a conflict
+    (`changedet patches conflicts`, `changedet patches resolve PATCH_ID --keep ours|theirs`). Tiles whose map the
+    delivery moved are decided again. If the region already exists with another frame than the importer's, the
+    data is reprojected into it. An OSM extract gives the road layer (SD roads) only: a region with nothing else
+    has no HD map yet, and `changedet run` maps it from the drives with PGMapNet (README, "A region with no HD map
+    yet")."""
     import dataclasses
 
+    from changedet.patches.rebase import import_delivery
     from mapstore.crs import CRSError
-    from mapstore.elements import CLASS_NAMES
-    from mapstore.importers import ImportFormatError, drop_copies, reproject
+    from mapstore.importers import ImportFormatError, reproject
     from mapstore.store import MapStore, StoreError
 
     if fmt not in IMPORT_FORMATS:
@@ -98,38 +123,47 @@ def import_cmd(fmt: str = typer.Argument(..., metavar="FORMAT",
     console = Console(stderr=True, quiet=as_json)
     try:
         with MapStore.open(db) as store:
-            before = store.current_version(region)
             with console.status(f"reading {fmt} {path} ..."):
                 result = _read_source(fmt, path, region, store, crs)
             existing = {r.name: r for r in store.regions()}.get(region)
             reprojected = existing is not None and existing != dataclasses.replace(result.region, name=region)
             if reprojected:
                 result = reproject(result, existing)
-            copies: dict[str, str] = {}
-            if existing is not None:  # an overlapping map repeats the elements it shares under other ids
-                result, copies = drop_copies(result, store.elements(region))
-            with console.status(f"writing {len(result.elements)} elements to {db} ..."):
-                version = store.import_result(result, region=region)
-            counts = {name: 0 for name in CLASS_NAMES}
-            for el in result.elements:
-                counts[CLASS_NAMES[el.cls]] += 1
+            with console.status(f"writing {region} to {db} ..."):
+                rep = import_delivery(store, result, region=region)
             totals = store.class_counts(region)
     except ModuleNotFoundError as e:
         fail(f"the {fmt} importer is not available ({e})")
     except (ImportFormatError, StoreError, CRSError, FileNotFoundError) as e:
         fail(str(e))
-    info = {"region": region, "format": fmt, "source": result.source, "version": version,
-            "new_version": version != before, "reprojected": reprojected, "imported": counts,
-            "copies_skipped": len(copies), "lanes": len(result.lanes), "sd_roads": len(result.sd_roads),
-            "store": totals}
+    info = rep.to_json() | {"format": fmt, "reprojected": reprojected, "store": totals}
     if as_json:
         echo_json(info)
         return
-    what = ", ".join(f"{n} {c}" for c, n in counts.items())
-    extra = "".join(f", {n} {k}" for k, n in (("lanes", len(result.lanes)), ("SD roads", len(result.sd_roads))) if n)
-    state = f"version {version}" if version != before else f"unchanged at version {version} (identical content)"
-    skipped = f"; skipped {len(copies)} elements already in the region under other ids" if copies else ""
-    typer.echo(f"{region}: imported {what}{extra} from {result.source or path}{skipped}; {state}")
+    typer.echo(_import_summary(rep, result.source or path))
+
+
+def _import_summary(rep, source: str) -> str:
+    """The one-line report of an import (changedet.patches.rebase.DeliveryReport)."""
+    skipped = f"; skipped {rep.copies} elements already in the region under other ids" if rep.copies else ""
+    if rep.is_noop:
+        return (f"unchanged: {rep.region} is unchanged at version {rep.version} (identical content: {source}, "
+                f"{rep.unchanged} elements){skipped}")
+    what = ", ".join(f"{n} {c}" for c, n in ((c, rep.added.get(c, 0) + rep.changed.get(c, 0)) for c in rep.added)
+                     if n) or "no elements"
+    n_changed = sum(rep.changed.values())
+    extra = "".join(f", {n} {k}" for k, n in (("lanes", rep.lanes), ("SD roads", rep.sd_roads)) if n)
+    line = (f"{rep.region}: imported {what}{extra} from {source}"
+            + (f" ({n_changed} changed)" if n_changed else "") + f"{skipped}; version {rep.base_version}")
+    if rep.rebased:
+        line += f"; rebased {len(rep.rebased)} patch(es) ({', '.join(f'{p} -> version {v}' for p, v in rep.rebased.items())})"
+    if rep.conflicts:
+        line += (f"; {len(rep.conflicts)} conflict(s) ({', '.join(rep.conflicts)}): see `changedet patches conflicts`")
+    if rep.overwritten:
+        line += f"; replaced {len(rep.overwritten)} local edit(s) that no patch made"
+    if rep.reset_tiles:
+        line += f"; {len(rep.reset_tiles)} tile(s) to decide again"
+    return line
 
 
 @app.command("export")
@@ -142,22 +176,31 @@ def export_cmd(out: Path = typer.Argument(..., help="Output GeoJSON file."),
                tiles: Optional[str] = typer.Option(None, "--tiles", help="Comma-separated tile ids."),
                wait_s: float = typer.Option(10.0, "--wait", help="Seconds to wait while a flow holds the store."),
                as_json: bool = typer.Option(False, "--json", help="Machine-readable output.")) -> None:
-    """Export a region's map (RFC 7946 GeoJSON, WGS84) at a version, optionally for a bbox or tiles."""
+    """Export a region's map (RFC 7946 GeoJSON, WGS84) at a version, optionally for a bbox or tiles.
+
+    The output folder must exist; an export that writes no feature warns on stderr."""
+    from changedet.cli.app import check_bbox, check_out_folder, check_wgs84_bbox, warn
     from mapstore.geojson_io import export_geojson
     from mapstore.store import MapStore, StoreError
 
-    box = _floats4(bbox, "--bbox")
-    wbox = _floats4(wgs84_bbox, "--wgs84-bbox")
+    box = check_bbox(_floats4(bbox, "--bbox"), "--bbox")
+    wbox = check_wgs84_bbox(_floats4(wgs84_bbox, "--wgs84-bbox"), "--wgs84-bbox")
     try:
         tile_ids = None if tiles is None else [int(t) for t in tiles.split(",") if t.strip()]
     except ValueError:
         fail(f"--tiles needs comma-separated integer tile ids, got {tiles!r}")
+    check_out_folder(out)
     try:
         with MapStore.open(db, read_only=True, wait_s=wait_s) as store:
+            current = store.current_version(store.get_region(region).name)
+            if version is not None and not 1 <= version <= current:
+                fail(f"region {region} of {db} has no map version {version} (versions 1..{current})")
             n = export_geojson(store, region, out, version=version, bbox=box, tiles=tile_ids, wgs84_bbox=wbox)
-            v = store.current_version(region) if version is None else version
+            v = current if version is None else version
     except (StoreError, ValueError) as e:
         fail(str(e))
+    if n == 0:
+        warn(f"wrote 0 features of {region} version {v} to {out}: nothing of the map lies in the area asked for")
     if as_json:
         echo_json({"region": region, "version": v, "features": n, "out": str(out)})
     else:
@@ -261,7 +304,7 @@ def sql_cmd(query: Optional[str] = typer.Argument(None, help="One SELECT stateme
 
 # ---- store maintenance: content checksum (issue 9: reliability) ----
 
-store_app = typer.Typer(help="Store maintenance: content checksum.", no_args_is_help=True)
+store_app = typer.Typer(help="Store maintenance: content checksum, integrity check.", no_args_is_help=True)
 app.add_typer(store_app, name="store")
 
 
@@ -284,3 +327,29 @@ def store_checksum_cmd(db: Path = typer.Option(..., "--db", help="DuckDB store f
         echo_json({"db": str(db), **cs.to_dict()})
     else:
         typer.echo(cs.digest)
+
+
+@store_app.command("check")
+def store_check_cmd(db: Path = typer.Option(..., "--db", help="DuckDB store file (opened read-only)."),
+                    as_json: bool = typer.Option(False, "--json", help="What was checked and found, as JSON.")) -> None:
+    """Verify a store read-only: it opens, its schema version and tables, every row readable, element WKB and
+    bboxes, references to regions and map versions. Exit 1 when something is wrong."""
+    from mapstore.integrity import StoreCheckError, check_store
+
+    try:
+        rep = check_store(db)
+    except StoreCheckError as e:
+        fail(str(e))
+    if as_json:
+        echo_json(rep.to_dict())
+    else:
+        for p in rep.problems:
+            typer.echo(f"problem: {p}")
+        for n in rep.notes:
+            typer.echo(f"note: {n}")
+        if rep.ok:
+            typer.echo(f"store {db}: ok - schema version {rep.schema_version}, {len(rep.tables)} tables, "
+                       f"{sum(rep.tables.values())} rows read, {rep.elements_checked} element geometries checked")
+    if not rep.ok:
+        more = f" (and {len(rep.problems) - 1} more)" if len(rep.problems) > 1 else ""
+        fail(f"store {db}: {rep.problems[0]}{more}")

@@ -60,8 +60,8 @@ class DeliveryReport:
     version_before: int
     version: int  # the region's version afterwards
     base_version: int | None = None  # the new base's import version (None: nothing written)
-    added: dict[str, int] = field(default_factory=dict)  # per class: elements the region did not have
-    changed: dict[str, int] = field(default_factory=dict)  # per class: elements whose content the delivery changed
+    added: dict[str, int] = field(default_factory=lambda: class_counts([]))  # per class: elements the region lacked
+    changed: dict[str, int] = field(default_factory=lambda: class_counts([]))  # per class: elements whose content the delivery changed
     unchanged: int = 0
     copies: int = 0  # delivered elements that repeat base elements under other ids (skipped)
     lanes: int = 0  # new or changed lanes
@@ -79,7 +79,8 @@ class DeliveryReport:
     def to_json(self) -> dict[str, Any]:
         return {"region": self.region, "source": self.source, "version_before": self.version_before,
                 "version": self.version, "new_version": not self.is_noop, "base_version": self.base_version,
-                "imported": {"added": self.added, "changed": self.changed}, "unchanged": self.unchanged,
+                "imported": {c: n + self.changed.get(c, 0) for c, n in self.added.items()}, "added": self.added,
+                "changed": self.changed, "unchanged": self.unchanged,
                 "copies_skipped": self.copies, "lanes": self.lanes, "lanes_matched": self.lane_renames,
                 "sd_roads": self.sd_roads, "rebased": self.rebased, "conflicts": self.conflicts,
                 "overwritten_local_edits": self.overwritten, "reset_tiles": self.reset_tiles}
