@@ -3,6 +3,8 @@ rebasing applied patches onto a new base, conflicts and their resolution, re-dec
 
 from __future__ import annotations
 
+import json
+
 import shutil
 from collections import Counter
 from pathlib import Path
@@ -248,3 +250,24 @@ def test_cli_reimport_of_opendrive_after_a_patch(tmp_path):
         assert len(s.lanes("bautzen")) == n_lanes and len(s.elements("bautzen")) == n_live
         assert load_patch(s, "Pd").status == "applied"
         assert shapely.equals(next(e for e in s.elements("bautzen") if e.id == el.id).geom, moved)
+
+
+def test_cli_conflicts_and_resolve(tmp_path, capsys):
+    from cli_run import run_cli
+
+    db = tmp_path / "map.db"
+    with MapStore.open(db) as s:
+        import_delivery(s, vendor_map())
+        vendor_refresh(s)
+    code, out, err = run_cli(["patches", "conflicts", "--db", db, "--region", REGION], capsys)
+    assert code == 0 and "P1" in out and "v:d1" in out and "1 conflict(s)" in out, err
+    code, out, err = run_cli(["patches", "conflicts", "--db", db, "--json"], capsys)
+    assert code == 0 and [r["patch_id"] for r in json.loads(out)] == ["P1"]
+    code, out, err = run_cli(["patches", "resolve", "P1", "--db", db, "--keep", "mine"], capsys)
+    assert code != 0 and err.count("\n") == 1 and "--keep" in err
+    code, out, err = run_cli(["patches", "resolve", "P2", "--db", db, "--keep", "ours"], capsys)
+    assert code != 0 and "not in conflict" in err
+    code, out, err = run_cli(["patches", "resolve", "P1", "--db", db, "--keep", "ours"], capsys)
+    assert code == 0 and out.startswith("patch P1: applied"), err
+    code, out, err = run_cli(["patches", "conflicts", "--db", db, "--json"], capsys)
+    assert code == 0 and json.loads(out) == []

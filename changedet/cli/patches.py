@@ -9,7 +9,8 @@ import typer
 
 from changedet.cli.app import _table_text, app, echo_json, fail
 
-patches_app = typer.Typer(help="Candidate map patches: list, show, approve, reject, apply, roll back.",
+patches_app = typer.Typer(help="Candidate map patches: list, show, approve, reject, apply, roll back; conflicts with "
+                          "a map delivery and their resolution.",
                           no_args_is_help=True)
 app.add_typer(patches_app, name="patches")
 
@@ -171,6 +172,60 @@ def patches_rollback_cmd(patch_id: str = _PID, db: Path = _DB, wait_s: float = _
 
 
 
+
+
+# ---- conflicts with a map delivery (issue 29: changedet.patches.rebase) ----
+
+
+@patches_app.command("conflicts")
+def patches_conflicts_cmd(db: Path = _DB,
+                          region: Optional[str] = typer.Option(None, "--region", help="Only this region."),
+                          wait_s: float = _WAIT, as_json: bool = _JSON) -> None:
+    """Applied patches whose elements a new delivery changed: the delivery, the elements and why."""
+    from changedet.patches.rebase import list_conflicts
+    from mapstore.store import StoreError
+
+    with _patch_store(db, True, wait_s) as store:
+        try:
+            if region is not None:
+                store.get_region(region)
+            rows = list_conflicts(store, region)
+        except StoreError as e:
+            fail(str(e))
+    if as_json:
+        echo_json(rows)
+        return
+    cols = ["patch_id", "region", "delivery_version", "source", "elements", "reason"]
+    typer.echo(_table_text(cols, [(r["patch_id"], r["region"], r["delivery_version"], r["source"],
+                                   " ".join(r["elements"]), "; ".join(r["reasons"])) for r in rows], 10_000))
+    if rows:
+        typer.echo(f"{len(rows)} conflict(s): resolve each with `changedet patches resolve --db {db} PATCH_ID "
+                   f"--keep ours|theirs`")
+
+
+@patches_app.command("resolve")
+def patches_resolve_cmd(patch_id: str = _PID, db: Path = _DB,
+                        keep: str = typer.Option(..., "--keep", help="ours: apply the patch again over the "
+                                                 "delivery (a new version); theirs: keep the delivery's elements "
+                                                 "and mark the patch superseded."),
+                        wait_s: float = _WAIT, as_json: bool = _JSON) -> None:
+    """Resolve a patch in conflict with a map delivery by keeping ours or theirs."""
+    from changedet.patches import lifecycle as L
+    from changedet.patches.rebase import KEEP_CHOICES, resolve_conflict
+    from mapstore.store import StoreError
+
+    if keep not in KEEP_CHOICES:
+        fail(f"--keep must be one of {', '.join(KEEP_CHOICES)}, got {keep!r}")
+    with _patch_store(db, False, wait_s) as store:
+        try:
+            p = resolve_conflict(store, patch_id, keep)
+        except StoreError as e:  # PatchError, PatchConflict
+            fail(str(e))
+    if as_json:
+        echo_json(L.patch_summary(p))
+    else:
+        typer.echo(f"patch {p.patch_id}: {p.status}" + (f" (region {p.region} version {p.applied_version})"
+                                                         if keep == "ours" else " (the delivery's elements kept)"))
 
 
 # ---- review pictures (issue 7) ----
