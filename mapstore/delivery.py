@@ -217,5 +217,15 @@ def class_counts(elements: list[MapElement]) -> dict[str, int]:
     return counts
 
 
-__all__ = ["DeliveryConfig", "DeliveryDiff", "LOCAL_EDIT_KINDS", "base_rows", "class_counts", "delivery_hash",
-           "diff_delivery", "local_edits", "match_delivery", "write_base"]
+__all__ = [
+    "LOCAL_EDIT_KINDS",
+    "DeliveryConfig",
+    "DeliveryDiff",
+    "base_rows",
+    "class_counts",
+    "delivery_hash",
+    "diff_delivery",
+    "local_edits",
+    "match_delivery",
+    "write_base",
+]

@@ -4,7 +4,6 @@ rebasing applied patches onto a new base, conflicts and their resolution, re-dec
 from __future__ import annotations
 
 import json
-
 import shutil
 from collections import Counter
 from pathlib import Path

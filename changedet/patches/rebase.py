@@ -33,7 +33,14 @@ from changedet import decide
 from changedet.patches.lifecycle import PatchError, list_patches, load_patch, reset_set, save_patch
 from changedet.patches.model import Patch
 from changedet.patches.moved import MovedConfig, moved_tiles
-from mapstore.delivery import DeliveryConfig, DeliveryDiff, class_counts, diff_delivery, local_edits, write_base
+from mapstore.delivery import (
+    DeliveryConfig,
+    DeliveryDiff,
+    class_counts,
+    diff_delivery,
+    local_edits,
+    write_base,
+)
 from mapstore.importers import ImportResult
 from mapstore.store import MapStore
 from mapstore.versioning import Op, PatchConflict, VersioningConfig, apply_ops, live_snapshot
@@ -86,28 +93,42 @@ class DeliveryReport:
                 "overwritten_local_edits": self.overwritten, "reset_tiles": self.reset_tiles}
 
 
-def _same_place(op: Op, diff: DeliveryDiff, tol_m: float) -> list[str]:
+@dataclass
+class DeliveredIndex:
+    """The delivery's new and changed elements behind an STRtree, for the same-place test."""
+
+    elements: list
+    tree: shapely.STRtree
+
+    @classmethod
+    def of(cls, diff: DeliveryDiff) -> DeliveredIndex:
+        els = diff.added + diff.changed
+        return cls(els, shapely.STRtree([el.geom for el in els]))
+
+
+def _same_place(op: Op, index: DeliveredIndex, tol_m: float) -> list[str]:
     """Delivered (new or changed) elements other than the op's own, of its class, within tol_m of its geometry."""
-    if op.kind == "retire" or op.geom is None:
+    if op.kind == "retire" or op.geom is None or not index.elements:
         return []
     out = []
-    for el in diff.added + diff.changed:
-        if el.id == op.element_id or el.cls != op.cls:
-            continue
-        if shapely.hausdorff_distance(op.geom, el.geom) <= tol_m:
+    for k in sorted(index.tree.query(op.geom, predicate="dwithin", distance=tol_m)):
+        el = index.elements[int(k)]
+        if el.id != op.element_id and el.cls == op.cls and shapely.hausdorff_distance(op.geom, el.geom) <= tol_m:
             out.append(el.id)
     return out
 
 
-def conflict_reasons(p: Patch, diff: DeliveryDiff, cfg: RebaseConfig = RebaseConfig()) -> tuple[list[str], list[str]]:
+def conflict_reasons(p: Patch, diff: DeliveryDiff, cfg: RebaseConfig = RebaseConfig(),
+                     index: DeliveredIndex | None = None) -> tuple[list[str], list[str]]:
     """(reasons, delivered element ids) that make `p` a conflict with the delivery `diff` (empty: none)."""
+    index = DeliveredIndex.of(diff) if index is None else index
     changed = {el.id for el in diff.changed}
     reasons, ids = [], []
     for op in p.ops:
         if op.element_id in changed:
             reasons.append(f"{op.kind} {op.element_id}: the delivery changed this element")
             ids.append(op.element_id)
-        for other in _same_place(op, diff, cfg.same_place_m):
+        for other in _same_place(op, index, cfg.same_place_m):
             reasons.append(f"{op.kind} {op.element_id}: the delivery brings element {other} at the same place")
             ids.append(other)
     return reasons, list(dict.fromkeys(ids))
@@ -160,8 +181,9 @@ def with_evidence(store: MapStore, region: str, tile_ids: list[int]) -> list[int
 def _rebase_patches(store: MapStore, region: str, diff: DeliveryDiff, patches: list[Patch], base_version: int,
                     source: str, report: DeliveryReport, cfg: RebaseConfig) -> None:
     """Re-apply each applied patch on the new base, or mark it a conflict (module docstring, step 3)."""
+    index = DeliveredIndex.of(diff)
     for p in patches:
-        reasons, ids = conflict_reasons(p, diff, cfg)
+        reasons, ids = conflict_reasons(p, diff, cfg, index)
         if not reasons:
             try:
                 v = apply_ops(store, region, p.ops, note=f"patch {p.patch_id} rebased onto delivery version "
@@ -265,5 +287,13 @@ def resolve_conflict(store: MapStore, patch_id: str, keep: str, cfg: RebaseConfi
     return p
 
 
-__all__ = ["DeliveryReport", "KEEP_CHOICES", "RebaseConfig", "changed_tiles", "conflict_reasons", "import_delivery",
-           "list_conflicts", "resolve_conflict"]
+__all__ = [
+    "KEEP_CHOICES",
+    "DeliveryReport",
+    "RebaseConfig",
+    "changed_tiles",
+    "conflict_reasons",
+    "import_delivery",
+    "list_conflicts",
+    "resolve_conflict",
+]
