@@ -8,8 +8,10 @@ on stderr with exit code 1 (failures) or 2 (usage). The command names and option
 from __future__ import annotations
 
 import json
+import math
 import os
 import sys
+from pathlib import Path
 from typing import Optional
 
 import typer
@@ -19,6 +21,27 @@ os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
 
 app = typer.Typer(help="HD-map change detection and prior-map updates.", no_args_is_help=True,
                   add_completion=False, pretty_exceptions_enable=False)
+
+
+def _flags_shown_as_flags() -> None:
+    """typer 0.2x prints a boolean flag's type in help (`--json <bool>`), which reads as if the flag took a value
+    (`--json true` is refused): a flag that takes no value shows no type."""
+    from typer.core import TyperOption
+
+    shown = TyperOption.display_type_rich
+    if getattr(shown, "_changedet_flags", False):
+        return
+
+    def display_type_rich(self, ctx):
+        if self.is_flag and not self.count:
+            return None
+        return shown(self, ctx)
+
+    display_type_rich._changedet_flags = True  # type: ignore[attr-defined]
+    TyperOption.display_type_rich = display_type_rich
+
+
+_flags_shown_as_flags()
 
 
 class CLIError(Exception):
@@ -31,6 +54,62 @@ def fail(msg: str) -> None:
 
 def echo_json(obj) -> None:
     typer.echo(json.dumps(obj, indent=2, sort_keys=False, default=str))
+
+
+def warn(msg: str) -> None:
+    """A one-line warning on stderr (the command goes on)."""
+    typer.echo(f"warning: {one_line(msg)}", err=True)
+
+
+def one_line(text: object) -> str:
+    """A message on one line: the lines of a multi-line one (DuckDB's, Prefect's) joined."""
+    return " ".join(line.strip() for line in str(text).splitlines() if line.strip())
+
+
+LON_RANGE = (-180.0, 180.0)  # WGS84 longitude, degrees
+LAT_RANGE = (-90.0, 90.0)  # WGS84 latitude, degrees
+
+
+def check_bbox(box: Optional[tuple[float, float, float, float]], opt: str) -> Optional[tuple[float, float, float, float]]:
+    """A region-metres XMIN,YMIN,XMAX,YMAX box, or a one-line failure for an inverted or non-finite one."""
+    if box is None:
+        return None
+    xmin, ymin, xmax, ymax = box
+    if not all(map(math.isfinite, box)):
+        fail(f"{opt} {_fmt_box(box)} holds a value that is not a finite number")
+    if xmin > xmax or ymin > ymax:
+        fail(f"{opt} {_fmt_box(box)} is inverted: it needs XMIN <= XMAX and YMIN <= YMAX")
+    return box
+
+
+def check_wgs84_bbox(box: Optional[tuple[float, float, float, float]], opt: str
+                     ) -> Optional[tuple[float, float, float, float]]:
+    """A LON_MIN,LAT_MIN,LON_MAX,LAT_MAX box in degrees, or a one-line failure: out of range (with a hint when
+    it reads as LAT,LON order) or inverted. A swapped box that is in range is caught against the region's extent
+    (`mapstore.extent.swapped_wgs84_bbox`)."""
+    if box is None:
+        return None
+    check_bbox(box, opt)
+    lon0, lat0, lon1, lat1 = box
+    lon_ok = all(LON_RANGE[0] <= v <= LON_RANGE[1] for v in (lon0, lon1))
+    lat_ok = all(LAT_RANGE[0] <= v <= LAT_RANGE[1] for v in (lat0, lat1))
+    if not lat_ok and all(LAT_RANGE[0] <= v <= LAT_RANGE[1] for v in (lon0, lon1)):
+        fail(f"{opt} {_fmt_box(box)} has latitudes outside -90..90: it looks like LAT,LON order; give "
+             f"LON_MIN,LAT_MIN,LON_MAX,LAT_MAX")
+    if not (lon_ok and lat_ok):
+        fail(f"{opt} {_fmt_box(box)} is outside WGS84 (longitudes -180..180, latitudes -90..90)")
+    return box
+
+
+def _fmt_box(box) -> str:
+    return ",".join(f"{v:g}" for v in box)
+
+
+def check_out_folder(out: Path) -> None:
+    """An output file's folder must exist (it is never created behind the user's back)."""
+    parent = Path(out).parent
+    if not parent.is_dir():
+        fail(f"output folder {parent} does not exist (create it first): cannot write {out}")
 
 
 # ---- helpers the command modules share (the commands live in changedet/cli/<group>.py) ----
@@ -76,7 +155,7 @@ def main() -> None:
     try:
         app(standalone_mode=False)
     except CLIError as e:
-        typer.echo(f"error: {e}", err=True)
+        typer.echo(f"error: {one_line(e)}", err=True)
         sys.exit(1)
     except typer.Exit as e:
         sys.exit(e.exit_code)
@@ -95,10 +174,33 @@ def main() -> None:
         if isinstance(e, click.exceptions.ClickException):
             e.show()
             sys.exit(e.exit_code)
-        if isinstance(e, (ValueError, OSError, RuntimeError)) and not os.environ.get("CHANGEDET_DEBUG"):
-            typer.echo(f"error: {type(e).__name__}: {e}", err=True)
+        if os.environ.get("CHANGEDET_DEBUG"):
+            raise
+        if _is_duckdb_error(e):  # a damaged store: one line, never a traceback
+            db = _db_arg()
+            typer.echo(f"error: store {db or ''} cannot be read ({one_line(e)}); `changedet store check --db "
+                       f"{db or 'DB'}` says what is wrong", err=True)
+            sys.exit(1)
+        if isinstance(e, (ValueError, OSError, RuntimeError)):
+            typer.echo(f"error: {type(e).__name__}: {one_line(e)}", err=True)
             sys.exit(1)
         raise
+
+
+def _is_duckdb_error(e: BaseException) -> bool:
+    duckdb = sys.modules.get("duckdb")
+    return duckdb is not None and isinstance(e, duckdb.Error)
+
+
+def _db_arg() -> Optional[str]:
+    """The --db value of the command line, to name the store in a message (None when absent)."""
+    argv = sys.argv[1:]
+    for i, a in enumerate(argv):
+        if a == "--db" and i + 1 < len(argv):
+            return argv[i + 1]
+        if a.startswith("--db="):
+            return a.split("=", 1)[1]
+    return None
 
 
 if __name__ == "__main__":

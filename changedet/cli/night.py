@@ -180,8 +180,15 @@ def run_cmd(db: Path = typer.Option(..., "--db", help="DuckDB store (the flow is
                                                    "holds the store (default: fail at once naming the writer)."),
             verbose: bool = typer.Option(False, "--verbose", help="Show Prefect's own logs."),
             as_json: bool = typer.Option(False, "--json", help="Print the run report as JSON.")) -> None:
-    """Run the nightly flow once by hand: process new logs, decide, patch, vet (and apply), report."""
+    """Run the nightly flow once by hand: process new logs, decide, patch, vet (and apply), report.
+
+    Before Prefect starts, the store is read in full (read-only; a damaged one fails in one line) and its lock is
+    checked (held by another writer: fail at once naming it, or wait --wait). Exit 1 when a log failed or when
+    every new log was quarantined."""
     _quiet_prefect(verbose)
+    if not db.is_file():
+        fail(f"no store at {db} (create it with `changedet init --db {db}` and import a map)")
+    _check_before_flow(db, wait_s)
     from changedet.frames.network import FRAME_SOURCES, FrameSourceError
     from flows.nightly import run_nightly
     from flows.runners import RunnerError
@@ -189,8 +196,6 @@ def run_cmd(db: Path = typer.Option(..., "--db", help="DuckDB store (the flow is
 
     if frames not in FRAME_SOURCES:
         fail(f"--frames must be one of {', '.join(FRAME_SOURCES)}, got {frames!r}")
-    if not db.is_file():
-        fail(f"no store at {db} (create it with `changedet init --db {db}` and import a map)")
     try:
         report = run_nightly(db, logs, runner=runner, workers=workers, address=address, auto_apply=auto_apply,
                              frames=frames, model=model, out=out, seed=seed, wait_s=wait_s)
@@ -207,6 +212,22 @@ def run_cmd(db: Path = typer.Option(..., "--db", help="DuckDB store (the flow is
     if lg["new"] and lg["quarantined"] == lg["new"]:
         fail(f"every new log ({lg['new']}) was quarantined, nothing ingested; `changedet logs list --db {db}` says "
              f"why (fix the files: a changed log is retried on the next run)")
+
+
+def _check_before_flow(db: Path, wait_s: Optional[float]) -> None:
+    """What can fail a run at once, checked before Prefect's start-up (tens of seconds) and before anything writes:
+    the store's integrity (`mapstore.integrity.check_store`, read-only) and its lock (another writer: fail at once
+    naming it; with `wait_s`, wait for it first)."""
+    from mapstore.integrity import StoreCheckError, check_store
+
+    try:
+        rep = check_store(db, wait_s=wait_s or 0.0)
+    except StoreCheckError as e:  # another writer holds the lock (named in the message)
+        fail(str(e))
+    if not rep.ok:
+        more = f" (and {len(rep.problems) - 1} more)" if len(rep.problems) > 1 else ""
+        fail(f"store {db} is damaged, the run writes nothing: {rep.problems[0]}{more}; `changedet store check "
+             f"--db {db}` lists what is wrong")
 
 
 def _print_run(report: dict) -> None:

@@ -180,6 +180,7 @@ def export_cmd(out: Path = typer.Argument(..., help="Output GeoJSON file."),
 
     The output folder must exist; an export that writes no feature warns on stderr."""
     from changedet.cli.app import check_bbox, check_out_folder, check_wgs84_bbox, warn
+    from mapstore.extent import region_wgs84_extent, swapped_wgs84_bbox
     from mapstore.geojson_io import export_geojson
     from mapstore.store import MapStore, StoreError
 
@@ -195,6 +196,9 @@ def export_cmd(out: Path = typer.Argument(..., help="Output GeoJSON file."),
             current = store.current_version(store.get_region(region).name)
             if version is not None and not 1 <= version <= current:
                 fail(f"region {region} of {db} has no map version {version} (versions 1..{current})")
+            if wbox is not None and swapped_wgs84_bbox(wbox, region_wgs84_extent(store, region)):
+                fail(f"--wgs84-bbox {wgs84_bbox} misses region {region}, which it covers read as LAT,LON: give "
+                     f"LON_MIN,LAT_MIN,LON_MAX,LAT_MAX")
             n = export_geojson(store, region, out, version=version, bbox=box, tiles=tile_ids, wgs84_bbox=wbox)
             v = current if version is None else version
     except (StoreError, ValueError) as e:
@@ -331,13 +335,14 @@ def store_checksum_cmd(db: Path = typer.Option(..., "--db", help="DuckDB store f
 
 @store_app.command("check")
 def store_check_cmd(db: Path = typer.Option(..., "--db", help="DuckDB store file (opened read-only)."),
+                    wait_s: float = typer.Option(10.0, "--wait", help="Seconds to wait while a flow holds the store."),
                     as_json: bool = typer.Option(False, "--json", help="What was checked and found, as JSON.")) -> None:
     """Verify a store read-only: it opens, its schema version and tables, every row readable, element WKB and
     bboxes, references to regions and map versions. Exit 1 when something is wrong."""
     from mapstore.integrity import StoreCheckError, check_store
 
     try:
-        rep = check_store(db)
+        rep = check_store(db, wait_s=wait_s)
     except StoreCheckError as e:
         fail(str(e))
     if as_json:
