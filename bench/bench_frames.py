@@ -25,7 +25,7 @@ import shapely
 
 from changedet.paths import shared_data_dir
 from changedet.synth.drives import DriveConfig, av2_poses, plan_traversals
-from changedet.synth.sensor import (
+from changedet.sensor.synthetic import (
     CH_HEIGHT,
     CH_INTENSITY,
     SensorConfig,
@@ -99,7 +99,7 @@ def bench_world(name: str, elements, poses, frames: int, repeats: int, cfg: Sens
 
 
 def bench_av2_adapter(repeats: int) -> dict | None:
-    from changedet.synth.av2_lidar import GroundRaster, av2_frame, sweep_timestamps
+    from changedet.sensor.av2 import GroundRaster, av2_frame, sweep_timestamps
 
     root = shared_data_dir() / "av2"
     sweeps = [(log, ts, GroundRaster.from_log(log)) for log in sorted(root.glob("*/")) for ts in sweep_timestamps(log)]

@@ -29,7 +29,7 @@ from changedet.frames.model_zoo import load_network
 from changedet.synth import mix as M
 from changedet.synth.bias import LocalChangeConfig, local_world
 from changedet.synth.dataset import DatasetConfig, cached_frames, collate, make_sample
-from changedet.synth.sensor import SensorConfig, render_frame
+from changedet.sensor.synthetic import SensorConfig, render_frame
 from models.pace import ERRONEOUS, OCC_THRESHOLD, RELIABLE, tolerant_pace_labels
 
 CHANGE_TYPES = (M.LANE_GEOMETRY_CHANGE, M.DELETE_CROSSWALK, M.INSERT_CROSSWALK, M.DELETE_DIVIDER, M.LANE_ADDITION,

@@ -35,6 +35,7 @@ from changedet.frames.model_zoo import (
     spec_of,
 )
 from changedet.paths import project_data_dir
+from changedet.sensor.randomize import SensorRandomization
 from changedet.synth.dataset import DatasetConfig, NightlyPriorMix, build_split, validation_maps
 from changedet.synth.pg_inputs import PGInputConfig, build_pg_split
 from changedet.synth.style import StyleConfig
@@ -86,7 +87,9 @@ RECIPES: dict[str, Recipe] = {
                                                train_world_weights=NIGHTLY_WORLD_WEIGHTS,
                                                nightly=NightlyPriorMix(world_side=1.0),
                                                # lines close together, as real maps draw them
-                                               train_style=StyleConfig()), 1, 1, 4.0,
+                                               train_style=StyleConfig(),
+                                               # a sensor drawn per frame: the real lidars' range (issue 28)
+                                               sensor_randomization=SensorRandomization()), 1, 1, 4.0,
                       # PGMapNet: the first night (no memory) in 40 % of the samples, and a memory with the
                       # errors of the store's fused predictions (part-seen lines, lines drawn a lane off); 30 %
                       # of the SD layers unshifted (a well-aligned OSM layer: SD anchors worth keeping)

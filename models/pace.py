@@ -68,6 +68,29 @@ def tolerant_pace_labels(gt_raster: torch.Tensor, prior_raster: torch.Tensor, to
     return labels
 
 
+PAINT_CLASSES = (0, 1)  # divider, ped_crossing: what the lidar sees as paint (a boundary is a kerb: height)
+KERB_CLASS = 2
+
+
+def paint_blind_labels(labels: torch.Tensor, gt_raster: torch.Tensor, prior_raster: torch.Tensor,
+                       paint_seen: torch.Tensor, band_cells: int) -> torch.Tensor:
+    """The label rule for frames whose lidar shows no paint at all (issue 28).
+
+    labels (B, H, W) from `tolerant_pace_labels`; rasters (B, 3, H, W); paint_seen (B,) bool. Where a frame
+    shows no paint, a painted line (divider, crossing) of the prior that the world lacks, or one of the world
+    that the prior lacks, is not something the sensor could tell: its erroneous cells (within band_cells of
+    those lines and away from every kerb) become IGNORE. Where the frame shows paint elsewhere, a line
+    without paint IS the evidence of a deleted line, and the labels stay. Returns a new (B, H, W) tensor."""
+    blind = ~paint_seen.bool()
+    if not bool(blind.any()):
+        return labels
+    occ = lambda r, cls: (r[:, list(cls)] > OCC_THRESHOLD).any(dim=1)  # noqa: E731  (B, H, W)
+    paint = _near(occ(gt_raster, PAINT_CLASSES) | occ(prior_raster, PAINT_CLASSES), band_cells)
+    kerb = _near(occ(gt_raster, (KERB_CLASS,)) | occ(prior_raster, (KERB_CLASS,)), band_cells)
+    hide = blind[:, None, None] & paint & ~kerb & (labels == ERRONEOUS)
+    return torch.where(hide, torch.full_like(labels, IGNORE), labels)
+
+
 def mix_prior_raster(
     prior_raster: torch.Tensor,
     gt_raster: torch.Tensor,

@@ -14,9 +14,9 @@ import numpy as np
 import pytest
 import shapely
 
-from changedet.synth.av2_lidar import GroundRaster, av2_frame, sweep_timestamps
+from changedet.sensor.av2 import GroundRaster, av2_frame, sweep_timestamps
 from changedet.synth.drives import read_av2_pose_table
-from changedet.synth.sensor import CH_HEIGHT, CH_INTENSITY, observed_mask
+from changedet.sensor.synthetic import CH_HEIGHT, CH_INTENSITY, observed_mask
 from mapstore.importers.av2 import read_av2
 from mapstore.window import WindowIndex
 from models.bev import DEFAULT_GRID as G

@@ -15,7 +15,7 @@ from cli_run import run_cli
 from pyarrow import feather
 
 from changedet.frames.logs import read_log
-from changedet.synth.av2_lidar import av2_frame, ego_pose_at, pose_xy_yaw, sweep_timestamps
+from changedet.sensor.av2 import av2_frame, ego_pose_at, pose_xy_yaw, sweep_timestamps
 
 LOG_7FAB = "7fab2350-7eaf-3b7e-a39d-6937a4c1bede"  # 2 sweeps 0.1 s apart
 LOG_ADCF = "adcf7d18-0510-35b0-a2fa-b4cea13a6d76"  # 1 sweep
@@ -99,11 +99,11 @@ def test_a_sweep_with_no_pose_near_it_is_refused(av2_dir, av2_store, tmp_path, c
     log = _copy_log(av2_dir / LOG_ADCF, tmp_path / LOG_ADCF)
     ts = sweep_timestamps(log)[0]
     table = feather.read_table(log / "city_SE3_egovehicle.feather")
-    keep = np.abs(table.column("timestamp_ns").to_numpy().astype(np.int64) - ts) > 2_000_000_000  # a 4 s hole
+    keep = np.abs(table.column("timestamp_ns").to_numpy().astype(np.int64) - ts) > 2_000_000_000  # a 4 s hole: the first sweep falls before the table
     feather.write_feather(table.filter(keep), log / "city_SE3_egovehicle.feather")
     out_dir = tmp_path / "logs"
     res = _import(capsys, log, av2_store["both"], out_dir)
-    _one_line_failure(*res, f"{ts}.feather", "no ego pose within")
+    _one_line_failure(*res, f"{ts}.feather", "outside the pose table's time range")
     assert not out_dir.exists() or not any(out_dir.iterdir())
 
 

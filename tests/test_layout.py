@@ -11,13 +11,12 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 PKG = ROOT / "changedet"
 # the floor of each part of changedet (higher may import lower); synth, bench and training sit beside the flow
-FLOORS = {"paths": 0, "frames": 1, "evidence": 2, "decide": 3, "patches": 4, "night": 5, "cli": 6}
+FLOORS = {"paths": 0, "sensor": 1, "frames": 2, "evidence": 3, "decide": 4, "patches": 5, "night": 6, "cli": 7}
 BESIDE = ("synth", "bench", "training")
-# what a stage may still take from beside the flow: frames reads real-sensor and SD-map input code that lives
-# with the scenario engine (the AV2 lidar adapter and pose table, the SD-map derivation, PGMapNet's input
-# rasters and anchors), because training renders the same inputs (docs/decisions.md, "Layout")
-ALLOWED_BESIDE = {("frames.av2_logs", "synth.av2_lidar"), ("frames.av2_logs", "synth.drives"),
-                  ("frames.pg_source", "synth.pg_inputs"), ("frames.pg_source", "synth.sdmap"),
+# what a stage may still take from beside the flow: PGMapNet's frame source reads the SD-map derivation and its
+# input rasters and anchors, which live with the scenario engine because training renders the same inputs
+# (docs/decisions.md, "Layout"); the lidar input moved below the flow (changedet/sensor, issue 28)
+ALLOWED_BESIDE = {("frames.pg_source", "synth.pg_inputs"), ("frames.pg_source", "synth.sdmap"),
                   ("frames.pg_source", "synth.sd_anchors")}
 
 

@@ -136,9 +136,9 @@ def test_world_side_local_changes_repaint_the_sensor_and_keep_the_old_map_as_pri
     """At night the road changed and the map is old: the change is in what the sensor sees, the prior is clean."""
     cfg = D.DatasetConfig(prior_mix="nightly", nightly=D.NightlyPriorMix(world_side=1.0))
     fs = D.FrameSet(frames.frames, "train", 0, cfg)
-    seen = 0
+    seen, with_err = 0, 0
     for i in range(40):
-        prior, truth, sensor = D.draw_inputs(fs.frames, i, "train", fs._rng(i, 0), cfg)
+        prior, truth, sensor, _ = D.draw_inputs(fs.frames, i, "train", fs._rng(i, 0), cfg)
         if truth is None:
             continue
         seen += 1
@@ -149,8 +149,11 @@ def test_world_side_local_changes_repaint_the_sensor_and_keep_the_old_map_as_pri
         assert np.array_equal(s["sensor"], sensor.astype(np.float32))
         lab = tolerant_pace_labels(torch.from_numpy(s["gt_raster"])[None], torch.from_numpy(s["prior_raster"])[None],
                                    1, 1)
-        assert int((lab == ERRONEOUS).sum()) > 0, i
+        with_err += int((lab == ERRONEOUS).sum()) > 0
     assert seen >= 8  # 40 % of draws are local, a few frames have no site
+    # the changed world makes erroneous cells (a change of ~1 cell, e.g. a lane narrowed 0.35 m, may fall
+    # inside the tolerance and ignore bands only)
+    assert with_err >= 0.75 * seen, (with_err, seen)
     plain = D.FrameSet(frames.frames, "train", 0, D.DatasetConfig(prior_mix="nightly"))
     assert all(D.draw_inputs(plain.frames, i, "train", plain._rng(i, 0), plain.cfg)[1] is None for i in range(40))
 

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import shapely
 
-from changedet.synth.sensor import (
+from changedet.sensor.synthetic import (
     CH_DENSITY,
     CH_HEIGHT,
     CH_INTENSITY,
@@ -17,6 +17,7 @@ from changedet.synth.sensor import (
     observed_mask,
     paint_layer,
     render_frame,
+    road_only,
     shadow_ranges,
 )
 from models.bev import DEFAULT_GRID as G
@@ -105,7 +106,7 @@ def test_crosswalk_stripes() -> None:
 
 def test_curbs_in_height_channel() -> None:
     vecs, dashed, _, bnds = _road()
-    cfg = SensorConfig()
+    cfg = road_only()  # the road surface alone: no parked cars on the kerb band
     road_poly = shapely.Polygon(np.concatenate([bnds[0], bnds[1][::-1]]))
     cells = shapely.points(G.cell_centres().reshape(-1, 2))
     inside = shapely.contains(road_poly, cells).reshape(G.shape)
@@ -124,7 +125,7 @@ def test_curbs_in_height_channel() -> None:
 
 def test_vehicles_cast_shadows() -> None:
     vecs, dashed, _, _ = _road()
-    cfg = SensorConfig()
+    cfg = road_only()
     car = np.array([[12.0, 0.0, 0.0, 4.5, 1.9]])  # 12 m ahead, in our lane
     f = render_frame(vecs, np.random.default_rng(0), cfg, occluders=car, dashed=dashed)
     obs = observed_mask(f)

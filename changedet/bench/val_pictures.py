@@ -28,7 +28,7 @@ import torch
 from changedet.frames.model_zoo import is_pgmapnet, load_network
 from changedet.synth.dataset import EVAL_BIASES, DatasetConfig, FrameSet, build_split, collate
 from changedet.synth.pictures import CLASS_COLOURS
-from changedet.synth.sensor import CH_INTENSITY
+from changedet.sensor.synthetic import CH_INTENSITY
 from models.bev import DEFAULT_GRID, BEVGrid
 from models.pace import ERRONEOUS
 from models.priormaskmap import postprocess

@@ -8,7 +8,7 @@ An AV2 log folder (the format of AV2 and of the TbV change data set) holds
   * ``calibration/`` (optional; the BEV frame needs only the ego-frame points, so it is recorded, not used).
 
 Every sweep kept becomes one frame: its BEV picture from the lidar adapter
-(`changedet.synth.av2_lidar.av2_frame`, the same binning the sensor calibration measured) and the ego
+(`changedet.sensor.av2.av2_frame`, the same binning the sensor calibration measured) and the ego
 pose at the sweep's timestamp, moved from the AV2 city frame into the store region's frame (an identity
 when the region is that city frame). Sweeps are thinned to the pipeline's frame rate (a sweep closer in
 time than 1 / rate to the last kept one is skipped).
@@ -28,17 +28,19 @@ from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
+from pyarrow import feather
 
 import sql as sql_files
 from changedet.frames.logs import LogError, LogMeta, Poses, check_log_id, write_log
-from changedet.synth.av2_lidar import GroundRaster, av2_frame, sweep_timestamps
-from changedet.synth.drives import NS_PER_S, DriveConfig, pose_table_at, read_av2_pose_table
+from changedet.sensor.av2 import GroundRaster, av2_frame, sweep_timestamps
+from changedet.sensor.channels import FRAME_RATE_HZ
+from changedet.sensor.poses import NS_PER_S, POSE_FILE, interpolate_poses, read_av2_pose_table
 from mapstore.crs import AV2_CITY_ORIGINS, Region, av2_city_region
 from mapstore.importers.av2 import parse_archive_name
 from models.bev import DEFAULT_GRID
 
 SENSOR_KIND = "av2_lidar_bev"  # one of changedet.frames.logs.REAL_SENSOR_KINDS: frames from a real AV2 lidar
-POSE_FILE = "city_SE3_egovehicle.feather"
+CALIBRATION_FILE = Path("calibration") / "egovehicle_SE3_sensor.feather"
 
 
 class AV2LogError(ValueError):
@@ -47,7 +49,8 @@ class AV2LogError(ValueError):
 
 @dataclass(frozen=True)
 class AV2LogConfig:
-    rate_hz: float = DriveConfig().rate_hz  # the pipeline's frame rate (2 Hz); sweeps closer in time are skipped
+    rate_hz: float = FRAME_RATE_HZ  # the pipeline's frame rate (2 Hz); the sweeps between keyframes are
+    #                                 accumulated into the next one (changedet.sensor.av2.frame_sweeps)
     max_pose_gap_ms: float = 50.0  # a sweep needs a pose row this close in time (AV2 poses come every ~5 ms)
     region_margin_m: float = DEFAULT_GRID.x_max  # a pose may lie this far outside the region's map extent
     #                                              (half the perception range: the frame still sees the map)
@@ -125,11 +128,13 @@ def poses_at(table: dict[str, np.ndarray], timestamps_ns: list[int], max_gap_ms:
     bad = np.flatnonzero(gap_ns > max_gap_ms * 1e6)
     if len(bad):
         i = int(bad[0])
+        if q[i] < ts[0] or q[i] > ts[-1]:
+            raise AV2LogError(f"{where / 'sensors' / 'lidar' / f'{int(q[i])}.feather'}: the sweep is outside the "
+                              f"pose table's time range ({int(ts[0])}..{int(ts[-1])} ns in {where / POSE_FILE})")
         raise AV2LogError(f"{where / 'sensors' / 'lidar' / f'{int(q[i])}.feather'}: no ego pose within "
                           f"{max_gap_ms:g} ms of the sweep (nearest {gap_ns[i] / 1e6:.0f} ms away; poses cover "
                           f"{int(ts[0])}..{int(ts[-1])} ns)")
-    p = pose_table_at(table, q)
-    return p.x, p.y, p.yaw
+    return interpolate_poses(table, q)
 
 
 def to_region(city: str, region: Region, x: np.ndarray, y: np.ndarray,
@@ -165,6 +170,23 @@ def _check_inside(x: np.ndarray, y: np.ndarray, stamps: list[int], extent, margi
                           f"(x {xmin:.0f}..{xmax:.0f}, y {ymin:.0f}..{ymax:.0f}, +{margin:g} m); wrong region or city?")
 
 
+def _check_calibration(log_dir: Path) -> None:
+    """A log may come without calibration (the frames need only ego-frame points), but a calibration folder
+    without a readable egovehicle_SE3_sensor.feather is a damaged copy: AV2LogError naming the file."""
+    if not (log_dir / "calibration").is_dir():
+        return
+    path = log_dir / CALIBRATION_FILE
+    if not path.is_file():
+        raise AV2LogError(f"{path}: missing (the log has a calibration folder, so its copy is incomplete)")
+    try:
+        t = feather.read_table(path)
+    except (OSError, pa.ArrowException) as e:
+        raise AV2LogError(f"{path}: not a readable feather file ({e})") from None
+    missing = [c for c in ("sensor_name", "qw", "qx", "qy", "qz", "tx_m", "ty_m", "tz_m") if c not in t.column_names]
+    if missing:
+        raise AV2LogError(f"{path}: lacks columns {', '.join(missing)}")
+
+
 def convert_av2_log(log_dir: Path | str, region: Region, extent: tuple[float, float, float, float],
                     out_root: Path | str, cfg: AV2LogConfig = AV2LogConfig(), city: str | None = None,
                     progress: Callable[[int, int], None] | None = None) -> ConvertedLog:
@@ -188,6 +210,7 @@ def convert_av2_log(log_dir: Path | str, region: Region, extent: tuple[float, fl
     x, y, yaw = poses_at(table, kept, cfg.max_pose_gap_ms, log_dir)
     rx, ry, ryaw = to_region(c, region, x, y, yaw)
     _check_inside(rx, ry, kept, extent, cfg.region_margin_m, region.name, log_dir)
+    _check_calibration(log_dir)
     try:
         ground = GroundRaster.from_log(log_dir)
     except (OSError, ValueError) as e:
@@ -196,7 +219,7 @@ def convert_av2_log(log_dir: Path | str, region: Region, extent: tuple[float, fl
     for i, ts in enumerate(kept):
         path = log_dir / "sensors" / "lidar" / f"{ts}.feather"
         try:
-            frames[i] = av2_frame(log_dir, ts, ground=ground, poses=table).frame
+            frames[i] = av2_frame(log_dir, ts, ground=ground, poses=table, timestamps=sweeps).frame
         except (OSError, pa.ArrowException) as e:  # before ValueError: pyarrow's ArrowInvalid is one
             raise AV2LogError(f"{path}: not a readable feather file ({e})") from None
         except ValueError as e:
@@ -204,7 +227,7 @@ def convert_av2_log(log_dir: Path | str, region: Region, extent: tuple[float, fl
         if progress is not None:
             progress(i + 1, len(kept))
     start = datetime.fromtimestamp(kept[0] / NS_PER_S, UTC).isoformat()
-    calib = (log_dir / "calibration" / "egovehicle_SE3_sensor.feather").is_file()
+    calib = (log_dir / CALIBRATION_FILE).is_file()
     meta = LogMeta(log_id=log_id, region=region.name, vehicle=f"av2-{c.lower()}", start_time=start,
                    sensor_kind=SENSOR_KIND,
                    extra={"source": "argoverse2", "city": c, "av2_log": log_id, "sweeps": len(sweeps),

@@ -40,7 +40,7 @@ from models.bev import DEFAULT_GRID, BEVGrid
 FORMAT_VERSION = 1
 SENSOR_KINDS: tuple[str, ...] = ("synthetic_lidar_bev", "av2_lidar_bev")
 REAL_SENSOR_KINDS: frozenset[str] = frozenset({"av2_lidar_bev"})  # kinds whose frames are real sensor data
-NUM_CHANNELS = 3  # intensity, height above ground, point density (changedet.synth.sensor)
+NUM_CHANNELS = 3  # intensity, height above ground, point density (changedet.sensor.synthetic)
 SENSOR_DTYPE = np.float16  # half the disk of float32; BEV channels are in [0, a few], 3 significant digits
 META_FILE, FRAMES_FILE, SENSOR_FILE, OBSERVED_FILE = "meta.json", "frames.parquet", "sensor.npy", "observed.npy"
 GT_SUFFIX = ".gt"  # ground-truth tree name: <logs root> + GT_SUFFIX

@@ -1,9 +1,13 @@
-"""AV2 lidar adapter: a real Argoverse 2 sweep -> the (3, H, W) BEV frame of ``changedet.synth.sensor``.
+"""AV2 lidar adapter: real Argoverse 2 sweeps -> the (3, H, W) BEV frame of ``changedet.sensor.channels``.
 
-A sweep (``sensors/lidar/<timestamp_ns>.feather``, columns x, y, z, intensity, ... in the ego frame)
-is binned on the BEV grid of ``models.bev``:
-  0  intensity: mean raw intensity of the cell's points / ``intensity_scale`` (clipped to [0, 1]),
-     the normalisation the synthetic sensor's defaults are calibrated against;
+A frame is the keyframe's sweep and the sweeps before it within one frame interval (up to
+``sweeps_per_frame``: at 10 Hz and the pipeline's 2 Hz, five), each moved into the keyframe's ego frame
+with the log's poses (motion compensation), as the synthetic renderer accumulates its sweeps. The points
+(``sensors/lidar/<timestamp_ns>.feather``, columns x, y, z, intensity, ... in the ego frame of their
+sweep) are binned on the BEV grid of ``models.bev``:
+  0  intensity: mean raw intensity of the cell's points / ``intensity_scale`` (the AV2 uint8 scale / 100),
+     then normalised against the frame's own road (``changedet.sensor.channels.normalise_intensity``, the
+     rule the renderer applies too);
   1  height above the local ground (metres): mean over the cell's points of z - ground(x, y), the
      ground from the log's ground-height raster (``*_ground_height_surface____*.npy`` placed in the
      city frame by ``*___img_Sim2_city.json``: image = s * (R @ city_xy + t), 0.3 m cells) where it
@@ -25,8 +29,17 @@ from pathlib import Path
 import numpy as np
 from pyarrow import feather
 
-from changedet.synth.drives import quat_to_yaw, read_av2_pose_table
-from changedet.synth.sensor import CH_DENSITY, CH_HEIGHT, CH_INTENSITY, NUM_CHANNELS, SensorConfig
+from changedet.sensor.channels import (
+    CH_DENSITY,
+    CH_HEIGHT,
+    CH_INTENSITY,
+    FRAME_RATE_HZ,
+    NUM_CHANNELS,
+    IntensityNorm,
+    normalise_intensity,
+)
+from changedet.sensor.poses import NS_PER_S, quat_to_yaw, read_av2_pose_table
+from changedet.sensor.synthetic import SensorConfig
 from models.bev import DEFAULT_GRID, BEVGrid
 
 LIDAR_DIR = Path("sensors") / "lidar"
@@ -35,6 +48,9 @@ LIDAR_DIR = Path("sensors") / "lidar"
 @dataclass(frozen=True)
 class AV2BEVConfig:
     intensity_scale: float = 100.0  # raw uint8 / 100: AV2 paint returns (~90-115) -> ~1, asphalt (~8) -> 0.08
+    norm: IntensityNorm = IntensityNorm()  # then the road median -> one level, whatever the lidar's scale
+    sweeps_per_frame: int = SensorConfig().sweeps_per_frame  # as the renderer: the sweeps of one frame interval
+    frame_rate_hz: float = FRAME_RATE_HZ
     density_full_count: float = SensorConfig().density_full_count  # same density scale as the synthetic sensor
     height_clip_m: tuple[float, float] = SensorConfig().height_clip_m
     keep_height_m: tuple[float, float] = (-1.0, 4.0)  # points outside this band above ground are dropped
@@ -64,7 +80,11 @@ def read_sweep(log_dir: Path | str, timestamp_ns: int) -> np.ndarray:
     if missing:
         raise ValueError(f"{path}: lacks columns {', '.join(missing)}")
     pts = np.stack([t.column(c).to_numpy().astype(np.float64) for c in ("x", "y", "z", "intensity")], axis=1)
-    return pts[np.isfinite(pts).all(axis=1)]
+    bad = ~np.isfinite(pts).all(axis=1)
+    if bad.any():
+        raise ValueError(f"{path}: {int(bad.sum())} of {len(pts)} points have a non-finite x, y, z or intensity "
+                         f"(first at row {int(np.flatnonzero(bad)[0])})")
+    return pts
 
 
 def _quat_to_matrix(qw: float, qx: float, qy: float, qz: float) -> np.ndarray:
@@ -181,7 +201,7 @@ def points_to_bev(points_ego: np.ndarray, hag: np.ndarray, cfg: AV2BEVConfig = A
     seen = count > 0
     denom = np.maximum(count, 1.0)
     out = np.zeros((NUM_CHANNELS, grid.rows, grid.cols), dtype=np.float32)
-    out[CH_INTENSITY] = np.where(seen, np.clip(s_int / denom / cfg.intensity_scale, 0.0, 1.0), 0.0).reshape(grid.shape)
+    out[CH_INTENSITY] = np.where(seen, s_int / denom / cfg.intensity_scale, 0.0).reshape(grid.shape)
     out[CH_HEIGHT] = np.where(seen, np.clip(s_h / denom, *cfg.height_clip_m), 0.0).reshape(grid.shape)
     out[CH_DENSITY] = (np.log1p(count) / math.log1p(cfg.density_full_count)).reshape(grid.shape)
     return out
@@ -190,24 +210,52 @@ def points_to_bev(points_ego: np.ndarray, hag: np.ndarray, cfg: AV2BEVConfig = A
 @dataclass
 class AV2Frame:
     frame: np.ndarray  # (3, H, W) float32
-    pose: tuple[float, float, float]  # ego x, y, yaw in the city frame
+    pose: tuple[float, float, float]  # ego x, y, yaw in the city frame (of the keyframe's sweep)
     timestamp_ns: int
-    points: np.ndarray  # (N, 4) ego x, y, z, intensity of the sweep
+    points: np.ndarray  # (N, 4) x, y, z, intensity of every accumulated point, in the keyframe's ego frame
     hag: np.ndarray  # (N,) height above ground of each point
+    sweeps: int = 1  # sweeps accumulated
+    intensity_gain: float = 1.0  # raw intensity -> channel 0 (1 / intensity_scale times the normalisation's gain)
+
+
+def frame_sweeps(timestamps_ns: list[int], timestamp_ns: int, cfg: AV2BEVConfig = AV2BEVConfig()) -> list[int]:
+    """The sweeps of the frame whose keyframe is `timestamp_ns`: up to sweeps_per_frame - 1 sweeps before it
+    within one frame interval (1 / frame_rate_hz), oldest first, then the keyframe."""
+    period = NS_PER_S / cfg.frame_rate_hz
+    before = sorted(t for t in timestamps_ns if timestamp_ns - period < t < timestamp_ns)
+    keep = max(cfg.sweeps_per_frame - 1, 0)
+    return (before[len(before) - keep:] if keep else []) + [int(timestamp_ns)]
 
 
 def av2_frame(log_dir: Path | str, timestamp_ns: int, cfg: AV2BEVConfig = AV2BEVConfig(),
               grid: BEVGrid = DEFAULT_GRID, ground: GroundRaster | None = None,
-              poses: dict[str, np.ndarray] | None = None) -> AV2Frame:
-    """One real sweep of an AV2 log as a BEV frame, with its city-frame pose (ground, poses: the log's
-    raster and pose table when the caller holds them, so a log's sweeps read them once)."""
-    pts = read_sweep(log_dir, timestamp_ns)
-    rot, t = ego_pose_at(log_dir, timestamp_ns, poses)
+              poses: dict[str, np.ndarray] | None = None, timestamps: list[int] | None = None) -> AV2Frame:
+    """One frame of an AV2 log: the keyframe sweep `timestamp_ns` with the sweeps before it in its interval
+    (`frame_sweeps`), motion-compensated into the keyframe's ego frame, binned and normalised.
+
+    ground, poses, timestamps: the log's raster, pose table and sweep list when the caller holds them (a log's
+    frames read them once). IntensityScaleWarning when the road reads far off the expected scale."""
+    table = poses if poses is not None else read_av2_pose_table(log_dir)
+    stamps = timestamps if timestamps is not None else sweep_timestamps(log_dir)
     g = ground if ground is not None else GroundRaster.from_log(log_dir)
-    hag = height_above_ground(pts, rot, t, g, cfg, grid)
-    return AV2Frame(frame=points_to_bev(pts, hag, cfg, grid), pose=pose_xy_yaw(rot, t),
-                    timestamp_ns=int(timestamp_ns), points=pts, hag=hag)
+    rot_k, t_k = ego_pose_at(log_dir, timestamp_ns, table)
+    pts_all, hag_all = [], []
+    used = frame_sweeps(stamps, int(timestamp_ns), cfg)
+    for ts in used:
+        pts = read_sweep(log_dir, ts)
+        rot, t = ego_pose_at(log_dir, ts, table)
+        hag_all.append(height_above_ground(pts, rot, t, g, cfg, grid))
+        if ts != int(timestamp_ns):  # ego(ts) -> city -> ego(keyframe): city = R @ ego + t
+            xyz = (pts[:, :3] @ rot.T + t - t_k) @ rot_k
+            pts = np.column_stack([xyz, pts[:, 3]])
+        pts_all.append(pts)
+    pts, hag = np.concatenate(pts_all), np.concatenate(hag_all)
+    frame = points_to_bev(pts, hag, cfg, grid)
+    where = str(Path(log_dir) / LIDAR_DIR / f"{int(timestamp_ns)}.feather")
+    gain = normalise_intensity(frame, cfg.norm, where)
+    return AV2Frame(frame=frame, pose=pose_xy_yaw(rot_k, t_k), timestamp_ns=int(timestamp_ns), points=pts, hag=hag,
+                    sweeps=len(used), intensity_gain=gain / cfg.intensity_scale)
 
 
-__all__ = ["AV2BEVConfig", "AV2Frame", "GroundRaster", "av2_frame", "ego_pose_at", "fit_ground_plane",
+__all__ = ["AV2BEVConfig", "AV2Frame", "GroundRaster", "av2_frame", "ego_pose_at", "fit_ground_plane", "frame_sweeps",
            "height_above_ground", "points_to_bev", "pose_xy_yaw", "quat_to_yaw", "read_sweep", "sweep_timestamps"]

@@ -14,7 +14,7 @@ What makes it hard (and how it stays learnable): points fall on the ground rings
 between rings are empty and far cells sparse and noisy; random vehicles cast polar shadows; paint is
 faded in ~10 m stretches and worn away in ~1 m patches; asphalt has a patchy texture and per-point noise; a few
 cells hold spurious bright returns. The map still shows: paint is many times brighter than asphalt
-(as in the AV2 sweeps, see ``changedet.synth.av2_lidar``), curbs stand out in height.
+(as in the AV2 sweeps, see ``changedet.sensor.av2``), curbs stand out in height.
 
 When the pose (region frame) is given, paint fade and wear, dash phase and crosswalk stripe phase are fixed
 in the world, so repeated traversals of a street see the same worn patches and dashes; without it
@@ -25,7 +25,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from functools import lru_cache
 
 import cv2
@@ -34,8 +34,16 @@ import numpy as np
 from mapstore.elements import BOUNDARY, DIVIDER, PED_CROSSING, MapElement
 from models.bev import DEFAULT_GRID, BEVGrid
 
-NUM_CHANNELS = 3
-CH_INTENSITY, CH_HEIGHT, CH_DENSITY = 0, 1, 2
+from changedet.sensor.channels import (  # noqa: F401  (observed_mask: re-exported for the renderer's callers)
+    CH_DENSITY,
+    CH_HEIGHT,
+    CH_INTENSITY,
+    DENSITY_FULL_COUNT,
+    NUM_CHANNELS,
+    IntensityNorm,
+    normalise_intensity,
+    observed_mask,
+)
 _HASH_MUL = (np.uint64(0x9E3779B97F4A7C15), np.uint64(0xC2B2AE3D27D4EB4F), np.uint64(0xFF51AFD7ED558CCD))
 
 
@@ -51,9 +59,9 @@ class SensorConfig:
     sweeps_per_frame: int = 5  # sweeps accumulated into one 2 Hz frame (all 10 Hz sweeps between keyframes)
     sweep_step_m: tuple[float, float] = (0.4, 1.4)  # ego travel between sweeps: 4-14 m/s at 10 Hz
     ego_footprint_m: tuple[float, float, float] = (-1.0, 3.9, 1.0)  # x from, x to, half width: the car's own body
-    density_full_count: float = 30.0  # count that maps to 1.0 in the density channel (log1p scale)
+    density_full_count: float = DENSITY_FULL_COUNT  # count that maps to 1.0 in the density channel (log1p scale)
     vehicle_density_gain: float = 3.0  # vertical vehicle faces collect several beams: more points than a ring cell
-    # --- intensity, normalised as raw AV2 uint8 / intensity_scale (changedet.synth.av2_lidar)
+    # --- intensity, normalised as raw AV2 uint8 / intensity_scale (changedet.sensor.av2)
     asphalt_intensity: float = 0.065  # AV2 BEV of adcf7d18 (av2_lidar adapter): ground cells median 0.068
     asphalt_texture_std: float = 0.025  # patchy asphalt (repairs, wet spots), low-frequency
     asphalt_texture_cell_m: float = 3.0  # size of those patches
@@ -88,6 +96,32 @@ class SensorConfig:
     ego_clearance_m: tuple[float, float] = (6.0, 2.5)  # no vehicle within |x| < 6, |y| < 2.5 of the ego
     azimuth_bins: int = 720  # 0.5 deg polar bins for shadow casting: 0.26 m at 30 m, under one cell
     world_seed: int = 0  # seeds the world-fixed fade and wear patterns (used when a pose is given)
+    # --- the world around the road (issue 28): on the real AV2 sweeps 51-53 % of the observed cells are
+    # above ground (buildings, trees, cars, poles); they stand beyond the kerb and cast shadows on the ground
+    facade_prob: float = 0.75  # share of the 10 deg azimuth sectors with a wall, fence, building or trees behind the kerb
+    facade_sector_deg: float = 10.0  # a facade (or a gap between buildings) spans one sector
+    facade_setback_m: tuple[float, float] = (0.5, 6.0)  # from the far edge of the sidewalk band to the facade
+    facade_depth_m: float = 1.5  # returns from the face of a wall / the crown of a tree: this deep in range
+    facade_height_m: tuple[float, float] = (1.2, 3.0)  # mean height of those returns (points above 4 m are dropped)
+    vegetation_frac: float = 0.3  # facades that are trees or hedges: they let part of the beams through
+    vegetation_transmit: float = 0.3  # share of the points that pass a tree to the ground behind it
+    facade_density_gain: float = 2.0  # a vertical face collects several beams: more points than a ring cell
+    facade_intensity: tuple[float, float] = (0.05, 0.35)  # brick, glass, leaves: raw / 100, per sector
+    parked_per_100m: float = 6.0  # parked cars per 100 m of kerb (urban street parking, gaps for drives)
+    parked_offset_m: float = 1.1  # centre of a parked car from the kerb line, toward the road
+    poles_per_100m: float = 4.0  # poles, signs, trunks per 100 m of kerb, on the sidewalk band
+    pole_size_m: float = 0.4
+    pole_height_m: float = 2.5
+    pole_offset_m: float = 0.8  # from the kerb line, away from the road
+    pedestrians_mean: float = 1.0  # Poisson mean of pedestrians on the sidewalks of the window
+    pedestrian_size_m: float = 0.6
+    pedestrian_height_m: float = 1.1
+    # --- ground-height error: the ground the heights are taken against is off by a smooth field
+    ground_error_std_m: float = 0.03  # AV2 ground raster vs. the sweep's ground returns: a few cm
+    ground_error_cell_m: float = 8.0  # size of the error's patches
+    # --- the sensor's own scale (removed again by changedet.sensor.channels.normalise_intensity)
+    intensity_gain: float = 1.0  # raw intensity scale of this lidar relative to the AV2 Pittsburgh units
+    paint_visibility: float = 1.0  # paint contrast the lidar sees (0: no line shows, as in AV2 log 7fab2350)
 
 
 # ---------------------------------------------------------------- cached geometry of the grid
@@ -438,6 +472,116 @@ def shadow_ranges(corners: np.ndarray, n_bins: int) -> np.ndarray:
     return out
 
 
+# ---------------------------------------------------------------- the world around the road
+
+
+@dataclass
+class KerbObjects:
+    """Objects along the kerbs of one frame: (V, 5) boxes (cx, cy, yaw, length, width) with (V,) heights and
+    (V,) intensities (raw / 100): parked cars on the road side, poles and pedestrians on the sidewalk."""
+
+    boxes: np.ndarray
+    heights: np.ndarray
+    intensities: np.ndarray
+
+
+def _kerb_samples(items, rng: np.random.Generator, per_100m: float, sensor: np.ndarray
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Points drawn along every boundary, `per_100m` per 100 m (a Poisson process): (K, 2) positions,
+    (K, 2) unit directions, (K, 2) unit normals toward the sensor's side (the road)."""
+    segs = [np.stack([p[:-1], p[1:]], axis=1) for cls, p, _ in items if cls == BOUNDARY]
+    if not segs or per_100m <= 0:
+        z = np.zeros((0, 2))
+        return z, z, z
+    seg = np.concatenate(segs)  # (S, 2, 2)
+    d = seg[:, 1] - seg[:, 0]
+    ln = np.hypot(d[:, 0], d[:, 1])
+    n = int(rng.poisson(per_100m * ln.sum() / 100.0))
+    if n == 0 or ln.sum() <= 0:
+        z = np.zeros((0, 2))
+        return z, z, z
+    k = rng.choice(len(seg), size=n, p=ln / ln.sum())
+    t = rng.random(n)[:, None]
+    pos = seg[k, 0] + t * d[k]
+    u = d[k] / np.maximum(ln[k], 1e-9)[:, None]
+    nrm = np.stack([-u[:, 1], u[:, 0]], axis=1)
+    nrm *= np.where(np.sum(nrm * (sensor - pos), axis=1) < 0, -1.0, 1.0)[:, None]
+    return pos, u, nrm
+
+
+def kerb_objects(items, rng: np.random.Generator, cfg: SensorConfig, grid: BEVGrid = DEFAULT_GRID) -> KerbObjects:
+    """Parked cars, poles and pedestrians along the boundaries of one frame (`items` from `_items`)."""
+    sensor = np.array([cfg.sensor_x_m, 0.0])
+    out_b, out_h, out_i = [np.zeros((0, 5))], [np.zeros(0)], [np.zeros(0)]
+    pos, u, nrm = _kerb_samples(items, rng, cfg.parked_per_100m, sensor)  # parked cars: on the road side
+    if len(pos):
+        c = pos + nrm * cfg.parked_offset_m
+        length = rng.uniform(*cfg.vehicle_length_m, len(c))
+        width = rng.uniform(*cfg.vehicle_width_m, len(c))
+        out_b.append(np.column_stack([c, np.arctan2(u[:, 1], u[:, 0]), length, width]))
+        out_h.append(np.full(len(c), cfg.vehicle_height_m))
+        out_i.append(np.full(len(c), cfg.vehicle_intensity))
+    pos, _, nrm = _kerb_samples(items, rng, cfg.poles_per_100m, sensor)  # poles and signs: behind the kerb
+    if len(pos):
+        c = pos - nrm * cfg.pole_offset_m
+        out_b.append(np.column_stack([c, np.zeros(len(c)), np.full((len(c), 2), cfg.pole_size_m)]))
+        out_h.append(np.full(len(c), cfg.pole_height_m))
+        out_i.append(np.full(len(c), cfg.vehicle_intensity))
+    n_ped = int(rng.poisson(cfg.pedestrians_mean))
+    if n_ped:
+        pos, _, nrm = _kerb_samples(items, rng, 1e4, sensor)  # dense draw, then keep n_ped of them
+        if len(pos):
+            k = rng.choice(len(pos), size=min(n_ped, len(pos)), replace=False)
+            c = pos[k] - nrm[k] * rng.uniform(0.5, cfg.curb_band_m, (len(k), 1))
+            out_b.append(np.column_stack([c, np.zeros(len(c)), np.full((len(c), 2), cfg.pedestrian_size_m)]))
+            out_h.append(np.full(len(c), cfg.pedestrian_height_m))
+            out_i.append(np.full(len(c), cfg.vehicle_intensity))
+    boxes = np.concatenate(out_b)
+    cx, cy = cfg.ego_clearance_m
+    keep = ~((np.abs(boxes[:, 0]) < cx) & (np.abs(boxes[:, 1]) < cy))
+    return KerbObjects(boxes[keep], np.concatenate(out_h)[keep], np.concatenate(out_i)[keep])
+
+
+def _facades(items, rng: np.random.Generator, cfg: SensorConfig, grid: BEVGrid, geo: _Geometry,
+             lam: np.ndarray, surf_i: np.ndarray, surf_h: np.ndarray) -> None:
+    """Walls, fences, buildings and trees behind the kerb, in place on lam, surf_i, surf_h (H, W).
+
+    Along each azimuth ray from the sensor the first boundary it crosses is the kerb; a sector of the sky
+    (facade_sector_deg) holds a facade with probability facade_prob, facade_setback_m behind the sidewalk
+    band: its face returns points facade_depth_m deep, and the ground behind it is dark (trees let
+    vegetation_transmit of the points through)."""
+    if cfg.facade_prob <= 0:
+        return
+    lines = [p for cls, p, _ in items if cls == BOUNDARY]
+    if not lines:
+        return
+    kerb = np.zeros(grid.shape, dtype=np.uint8)
+    q = _cv(grid, np.concatenate(lines)).reshape(-1, 1, 2)
+    cv2.polylines(kerb, np.split(q, np.cumsum([len(p) for p in lines])[:-1]), False, 1, thickness=1,
+                  lineType=cv2.LINE_8, shift=grid.shift_bits)
+    kr, kc = np.nonzero(kerb)
+    n_bins = cfg.azimuth_bins
+    first = np.full(n_bins, np.inf, dtype=np.float32)  # (A,) range of the kerb along each azimuth bin
+    np.minimum.at(first, geo.az_bin[kr, kc], geo.rng_m[kr, kc])
+    n_sec = max(1, round(360.0 / cfg.facade_sector_deg))
+    sec = (np.arange(n_bins) * n_sec) // n_bins  # (A,) sector of each bin
+    present = rng.random(n_sec) < cfg.facade_prob
+    setback = rng.uniform(*cfg.facade_setback_m, n_sec).astype(np.float32)
+    height = rng.uniform(*cfg.facade_height_m, n_sec).astype(np.float32)
+    colour = rng.uniform(*cfg.facade_intensity, n_sec).astype(np.float32)
+    transmit = np.where(rng.random(n_sec) < cfg.vegetation_frac, cfg.vegetation_transmit, 0.0).astype(np.float32)
+    face = np.where(present[sec], first + np.float32(cfg.curb_band_m) + setback[sec], np.inf)  # (A,)
+    f = face[geo.az_bin]  # (H, W) range of the facade along each cell's ray
+    s_cell = sec[geo.az_bin]
+    on_face = (geo.rng_m >= f) & (geo.rng_m < f + np.float32(cfg.facade_depth_m))
+    behind = geo.rng_m >= f + np.float32(cfg.facade_depth_m)
+    lam[behind] *= transmit[s_cell[behind]]
+    gain = np.float32(cfg.facade_density_gain / cfg.vehicle_density_gain)
+    lam[on_face] = np.maximum(lam[on_face], geo.vehicle_lam[on_face] * gain)
+    surf_i[on_face] = colour[s_cell[on_face]]
+    surf_h[on_face] = height[s_cell[on_face]]
+
+
 # ---------------------------------------------------------------- the frame
 
 
@@ -449,6 +593,7 @@ def render_frame(
     pose: tuple[float, float, float] | None = None,
     dashed: Sequence[bool] | None = None,
     grid: BEVGrid = DEFAULT_GRID,
+    norm: IntensityNorm = IntensityNorm(),
 ) -> np.ndarray:
     """Render one lidar-style BEV frame of the true map.
 
@@ -472,25 +617,38 @@ def render_frame(
     surf_i = texture * np.float32(cfg.asphalt_texture_std)  # (H, W) surface intensity, in place from here
     surf_i += np.float32(cfg.asphalt_intensity)
     surf_i[band] = cfg.sidewalk_intensity
-    surf_i += (np.float32(cfg.paint_intensity) - surf_i) * paint
+    surf_i += (np.float32(cfg.paint_intensity) - surf_i) * paint * np.float32(cfg.paint_visibility)
     surf_h = band * np.float32(cfg.curb_height_m)  # (H, W) surface height
 
-    # vehicles and their shadows
+    # vehicles, parked cars, poles, pedestrians and their shadows; walls and trees behind the kerb
     boxes = sample_vehicles(rng, cfg, grid) if occluders is None else np.asarray(occluders, dtype=np.float64).reshape(-1, 5)
+    heights = np.full(len(boxes), cfg.vehicle_height_m)
+    colours = np.full(len(boxes), cfg.vehicle_intensity)
+    kerb = kerb_objects(items, rng, cfg, grid)
+    boxes = np.concatenate([boxes, kerb.boxes])
+    heights = np.concatenate([heights, kerb.heights])
+    colours = np.concatenate([colours, kerb.intensities])
     lam = expected_points(rng, cfg, grid)  # (H, W)
     if len(boxes):
         corners = box_corners(boxes)  # (V, 4, 2)
-        veh = np.zeros(grid.shape, dtype=np.uint8)
-        for q in _cv(grid, corners):  # one call per box (fillPoly XORs overlapping polygons)
-            cv2.fillConvexPoly(veh, q.reshape(-1, 1, 2), 1, lineType=cv2.LINE_8, shift=grid.shift_bits)
-        veh = veh.view(bool)
+        obj = np.zeros(grid.shape, dtype=np.uint8)  # box index + 1 (later boxes over earlier ones)
+        for k, q in enumerate(_cv(grid, corners)):  # one call per box (fillPoly XORs overlapping polygons)
+            cv2.fillConvexPoly(obj, q.reshape(-1, 1, 2), (k % 255) + 1, lineType=cv2.LINE_8, shift=grid.shift_bits)
+        veh = obj > 0
+        which = (obj[veh].astype(np.int64) - 1)
         first_hit = shadow_ranges(corners - geo.sensor, cfg.azimuth_bins).astype(np.float32)[geo.az_bin]  # (H, W)
-        # behind the first hit is dark; a vehicle's own cells up to one car length deep return points
+        # behind the first hit is dark; an object's own cells up to one car length deep return points
         first_hit[veh] += cfg.vehicle_length_m[1]
         lam[veh] = geo.vehicle_lam[veh]
         lam[geo.rng_m > first_hit] = 0.0
-        surf_i[veh] = cfg.vehicle_intensity
-        surf_h[veh] = cfg.vehicle_height_m
+        surf_i[veh] = colours[which % len(colours)]
+        surf_h[veh] = heights[which % len(heights)]
+    _facades(items, rng, cfg, grid, geo, lam, surf_i, surf_h)
+    if cfg.ground_error_std_m > 0:  # the ground the heights are measured against is off by a smooth field
+        gh = max(1, round(h * grid.res / cfg.ground_error_cell_m))
+        gw = max(1, round(w * grid.res / cfg.ground_error_cell_m))
+        err = cv2.resize(rng.standard_normal((gh, gw), dtype=np.float32), (w, h), interpolation=cv2.INTER_LINEAR)
+        surf_h += err * np.float32(cfg.ground_error_std_m)
 
     # sampling: points per cell (P(0) = exp(-lam) exactly, then mean and spread of a Poisson count),
     # cell means with per-point noise averaged over the count
@@ -516,13 +674,18 @@ def render_frame(
     height *= np.float32(cfg.height_noise_m)
     height += surf_h
     out = np.empty((NUM_CHANNELS, h, w), dtype=np.float32)
-    np.clip(intensity, 0.0, 1.0, out=out[CH_INTENSITY])
+    np.maximum(intensity, 0.0, out=out[CH_INTENSITY])
+    out[CH_INTENSITY] *= np.float32(cfg.intensity_gain)  # this lidar's raw scale ...
     np.clip(height, *cfg.height_clip_m, out=out[CH_HEIGHT])
     out[:2] *= seen
     out[CH_DENSITY] = np.log1p(count) * np.float32(1.0 / math.log1p(cfg.density_full_count))
+    normalise_intensity(out, norm)  # ... removed by the rule the real adapter applies
+    out[CH_INTENSITY] *= seen
     return out
 
 
-def observed_mask(frame: np.ndarray) -> np.ndarray:
-    """(3, H, W) frame -> (H, W) bool: cells that received at least one point (density > 0)."""
-    return np.asarray(frame)[CH_DENSITY] > 0
+def road_only(cfg: SensorConfig = SensorConfig()) -> SensorConfig:
+    """`cfg` without the world around the road (no facades, parked cars, poles, pedestrians, ground-height
+    error): the road surface alone, for measuring what the renderer draws of the map itself."""
+    return replace(cfg, facade_prob=0.0, parked_per_100m=0.0, poles_per_100m=0.0, pedestrians_mean=0.0,
+                   ground_error_std_m=0.0)

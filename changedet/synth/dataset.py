@@ -36,7 +36,8 @@ from changedet.synth.procedural import ProceduralConfig, procedural_world
 from changedet.synth.sd_anchors import ANCHOR_KEYS
 from changedet.synth.segments import SegmentConfig, segment_world
 from changedet.synth.style import StyleConfig, style_world
-from changedet.synth.sensor import SensorConfig, dashed_flags, render_frame
+from changedet.sensor.randomize import SensorRandomization, draw_sensor, paint_seen
+from changedet.sensor.synthetic import SensorConfig, dashed_flags, render_frame
 from changedet.synth.world import World
 from mapstore.window import WindowIndex
 from models.bev import DEFAULT_GRID, BEVGrid, nearest_first, rasterize
@@ -45,8 +46,9 @@ from models.bev import DEFAULT_GRID, BEVGrid, nearest_first, rasterize
 # as prior (upper bound); "none" = no prior at all (empty prior: zero raster, no valid instance).
 EVAL_BIASES: tuple[str, ...] = ("mixed",) + TOPOLOGY_BIASES + ("rotation", "none", "clean")
 TRAIN_WORLDS: tuple[str, ...] = ("osm:helsinki", "osm:kotka", "procedural")
-CACHE_VERSION = 3  # bump when the cached arrays change meaning (2: OSM lane lines dashed, AV2 seams dropped;
-#                    3: gt_dashed kept, for frames re-rendered from a changed world)
+CACHE_VERSION = 4  # bump when the cached arrays change meaning (2: OSM lane lines dashed, AV2 seams dropped;
+#                    3: gt_dashed kept, for frames re-rendered from a changed world; 4: the realistic sensor
+#                    (changedet.sensor: world around the road, normalised intensity) and paint_seen kept)
 
 
 PRIOR_MIXES: tuple[str, ...] = ("paper", "nightly")
@@ -113,6 +115,8 @@ class DatasetConfig:
     nightly: NightlyPriorMix = NightlyPriorMix()
     # the training worlds (load_world names), with train_world_weights; osm:PATH may name a shared-data file
     train_worlds: tuple[str, ...] = TRAIN_WORLDS
+    # ours: the training frames' sensor drawn per frame (changedet.sensor.randomize); None: the default sensor
+    sensor_randomization: SensorRandomization | None = None
 
     def __post_init__(self) -> None:
         if self.prior_mix not in PRIOR_MIXES:
@@ -137,6 +141,7 @@ class BaseFrames:
     full_frame: np.ndarray  # (V,) int64 frame of each vector
     poses: np.ndarray  # (F, 3) float64 x, y, yaw in the world's frame
     world: np.ndarray  # (F,) str world name
+    paint_seen: np.ndarray  # (F,) bool: the frame's lidar shows paint (models.pace's label rule when it does not)
 
     def __len__(self) -> int:
         return len(self.sensor)
@@ -184,7 +189,7 @@ class BaseFrames:
         out["gt_cls"] = np.concatenate([_pad_k(p.gt_cls, k, -1) for p in parts])
         out["gt_pts"] = np.concatenate([_pad_k(p.gt_pts, k, 0.0) for p in parts])
         out["gt_dashed"] = np.concatenate([_pad_k(p.gt_dashed, k, False) for p in parts])
-        for name in ("sensor", "full_pts", "full_len", "full_cls", "poses", "world"):
+        for name in ("sensor", "full_pts", "full_len", "full_cls", "poses", "world", "paint_seen"):
             out[name] = np.concatenate([getattr(p, name) for p in parts])
         out["full_frame"], out["full_start"] = np.concatenate(frames), np.concatenate(starts)
         return cls(**out)
@@ -295,14 +300,16 @@ def validation_maps(data_dir: Path | None = None) -> list[Path]:
 
 
 def generate_frames(world: World, n_frames: int, rng: np.random.Generator, cfg: DatasetConfig = DatasetConfig(),
-                    sensor_cfg: SensorConfig = SensorConfig(), grid: BEVGrid = DEFAULT_GRID) -> BaseFrames:
-    """n_frames base frames on drives along the world's lanes (true poses; every frame_stride-th frame)."""
+                    sensor_cfg: SensorConfig = SensorConfig(), grid: BEVGrid = DEFAULT_GRID,
+                    randomization: SensorRandomization | None = None) -> BaseFrames:
+    """n_frames base frames on drives along the world's lanes (true poses; every frame_stride-th frame);
+    randomization: draw each frame's sensor from it (training), else every frame uses `sensor_cfg`."""
     if not world.lanes:
         raise ValueError(f"world {world.name!r}: no lanes to drive along")
     index = WindowIndex(world.elements, grid.x_max, grid.y_max)
     by_id = {e.id: e for e in world.elements}
     dcfg = DriveConfig(duration_s=cfg.drive_duration_s)
-    sensor, gt_cls, gt_pts, gt_dashed, poses = [], [], [], [], []
+    sensor, gt_cls, gt_pts, gt_dashed, poses, seen = [], [], [], [], [], []
     full_pts, full_len, full_cls, full_frame = [], [], [], []
     attempts = 0
     while len(sensor) < n_frames:
@@ -327,8 +334,10 @@ def generate_frames(world: World, n_frames: int, rng: np.random.Generator, cfg: 
             res = _match_resampled(full, res)
             f = len(sensor)
             dashed = dashed_flags(full, by_id)
-            sensor.append(render_frame(full, rng, sensor_cfg, pose=(x, y, yaw), dashed=dashed,
+            fcfg = draw_sensor(rng, sensor_cfg, randomization) if randomization is not None else sensor_cfg
+            sensor.append(render_frame(full, rng, fcfg, pose=(x, y, yaw), dashed=dashed,
                                        grid=grid).astype(np.float16))
+            seen.append(paint_seen(fcfg))
             c = np.full(cfg.max_gt, -1, np.int64)
             p = np.zeros((cfg.max_gt, cfg.num_points, 2), np.float32)
             d = np.zeros(cfg.max_gt, bool)
@@ -350,6 +359,7 @@ def generate_frames(world: World, n_frames: int, rng: np.random.Generator, cfg: 
         full_start=np.concatenate([[0], np.cumsum(lens)[:-1]]).astype(np.int64), full_len=lens,
         full_cls=np.asarray(full_cls, np.int64), full_frame=np.asarray(full_frame, np.int64),
         poses=np.asarray(poses, np.float64), world=np.asarray([world.name] * len(sensor)),
+        paint_seen=np.asarray(seen, bool),
     )
 
 
@@ -377,16 +387,19 @@ def cache_dir() -> Path:
 
 def cached_frames(source: str | Path, n_frames: int, seed: int, cfg: DatasetConfig = DatasetConfig(),
                   world: World | None = None, progress: bool = False, grid: BEVGrid = DEFAULT_GRID,
-                  segments: SegmentConfig | None = None, style: StyleConfig | None = None) -> BaseFrames:
+                  segments: SegmentConfig | None = None, style: StyleConfig | None = None,
+                  randomization: SensorRandomization | None = None) -> BaseFrames:
     """n_frames base frames of one world, generated in seeded shards and cached (resumable).
 
     grid: the BEV grid (and so the perception range) of the frames; a non-default grid (PGMapNet's
     100 m x 50 m range) is part of the cache key, the default one is not (older shards stay valid).
     segments: cut the world's lines into pieces first (the training worlds; part of the cache key);
-    style: then draw companion lines beside them (changedet.synth.style; part of the cache key)."""
+    style: then draw companion lines beside them (changedet.synth.style; part of the cache key);
+    randomization: each frame's sensor drawn from it (the training frames; part of the cache key)."""
     cfg_key = asdict(cfg)
     cfg_key.pop("train_segments")  # only `segments` and `style` below change what this world's frames hold
     cfg_key.pop("train_style")
+    cfg_key.pop("sensor_randomization")  # only `randomization` below does (the train split passes it)
     for name in PRIOR_ONLY_FIELDS:  # priors are made at batch time: base frames do not depend on them
         cfg_key.pop(name)
     parts_key = {"v": CACHE_VERSION, "src": str(source), "seed": seed, "cfg": cfg_key,
@@ -395,6 +408,8 @@ def cached_frames(source: str | Path, n_frames: int, seed: int, cfg: DatasetConf
         parts_key["segments"] = asdict(segments)
     if style is not None:
         parts_key["style"] = asdict(style)
+    if randomization is not None:
+        parts_key["randomization"] = asdict(randomization)
     if grid != DEFAULT_GRID:
         parts_key["grid"] = asdict(grid)
     key = _cache_key(parts_key)
@@ -413,7 +428,7 @@ def cached_frames(source: str | Path, n_frames: int, seed: int, cfg: DatasetConf
                 world = style_world(world, style) if style is not None else world
                 world_ready = True
             rng = np.random.default_rng([seed, s])
-            generate_frames(world, n, rng, cfg, grid=grid).to_npz(path)
+            generate_frames(world, n, rng, cfg, grid=grid, randomization=randomization).to_npz(path)
             if progress:
                 print(f"[dataset] {source}: shard {s + 1}/{n_shards} ({n} frames) -> {path}", flush=True)
         parts.append(BaseFrames.from_npz(path))
@@ -439,10 +454,10 @@ def build_split(split: str, n_frames: int, seed: int, bias: str = "train", cfg: 
                 for k, m in enumerate(_split_counts(n, np.ones(len(worlds)))):
                     if m:
                         parts.append(cached_frames(f"procedural:{k}", m, seed, cfg, worlds[k], progress, grid,
-                                                   cfg.train_segments, cfg.train_style))
+                                                   cfg.train_segments, cfg.train_style, cfg.sensor_randomization))
             else:
                 parts.append(cached_frames(name, n, seed, cfg, None, progress, grid, cfg.train_segments,
-                                           cfg.train_style))
+                                           cfg.train_style, cfg.sensor_randomization))
     elif split == "val":
         maps = validation_maps()
         counts = _split_counts(n_frames, np.ones(len(maps)))
@@ -502,11 +517,12 @@ def make_prior(true_vectors: list[tuple[int, np.ndarray]], bias: str, rng: np.ra
 
 def draw_inputs(frames: BaseFrames, i: int, bias: str, rng: np.random.Generator, cfg: DatasetConfig = DatasetConfig(),
                 grid: BEVGrid = DEFAULT_GRID
-                ) -> tuple[list[tuple[int, np.ndarray]], list[tuple[int, np.ndarray]] | None, np.ndarray | None]:
+                ) -> tuple[list[tuple[int, np.ndarray]], list[tuple[int, np.ndarray]] | None, np.ndarray | None,
+                           bool | None]:
     """Frame i's prior, and where the draw changes the WORLD instead (a nightly local change on the world
     side, `NightlyPriorMix.world_side`), the changed world's vectors and its sensor frame (3, H, W) rendered
-    at the frame's pose; (prior, None, None) otherwise. The prior of a world-side frame is the frame's true
-    map, the map as it was before the road changed."""
+    at the frame's pose, and whether that frame shows paint; (prior, None, None, None) otherwise. The prior of a
+    world-side frame is the frame's true map, the map as it was before the road changed."""
     true = frames.true_vectors(i)
     kind = None
     if bias == "train" and cfg.prior_mix == "nightly" and true:
@@ -517,21 +533,23 @@ def draw_inputs(frames: BaseFrames, i: int, bias: str, rng: np.random.Generator,
             keep = [k for k, (_, p) in enumerate(world) if len(p) >= 2]
             world, dashed = [world[k] for k in keep], [dashed[k] for k in keep]
             if records:
-                sensor = render_frame(world, rng, SensorConfig(), pose=tuple(frames.poses[i]), dashed=dashed,
-                                      grid=grid)
-                return true, world, sensor
-            return true, None, None  # no site for any change in this frame: a clean prior
-    return make_prior(true, bias, rng, cfg, kind), None, None
+                rnd = cfg.sensor_randomization
+                scfg = draw_sensor(rng, SensorConfig(), rnd) if rnd is not None else SensorConfig()
+                sensor = render_frame(world, rng, scfg, pose=tuple(frames.poses[i]), dashed=dashed, grid=grid)
+                return true, world, sensor, paint_seen(scfg)
+            return true, None, None, None  # no site for any change in this frame: a clean prior
+    return make_prior(true, bias, rng, cfg, kind), None, None, None
 
 
 def make_sample(frames: BaseFrames, i: int, prior: list[tuple[int, np.ndarray]], cfg: DatasetConfig = DatasetConfig(),
                 grid: BEVGrid = DEFAULT_GRID, capacity: int | None = None,
-                truth: list[tuple[int, np.ndarray]] | None = None, sensor: np.ndarray | None = None) -> dict:
+                truth: list[tuple[int, np.ndarray]] | None = None, sensor: np.ndarray | None = None,
+                seen: bool | None = None) -> dict:
     """Frame i with a prior -> numpy arrays of one sample (model tensor interface, no batch axis).
 
     capacity: prior instance slots (default cfg.max_prior, the network's N; evaluation sets use
-    cfg.eval_prior_capacity). truth / sensor: a changed world's vectors and sensor frame (3, H, W) in place
-    of the frame's own (`draw_inputs`)."""
+    cfg.eval_prior_capacity). truth / sensor / seen: a changed world's vectors, sensor frame (3, H, W) and
+    paint flag in place of the frame's own (`draw_inputs`)."""
     truth = frames.true_vectors(i) if truth is None else truth
     n_slots = cfg.max_prior if capacity is None else capacity
     raster_prior = prior  # M_R shows every prior vector in range: a raster has no instance limit
@@ -548,6 +566,7 @@ def make_sample(frames: BaseFrames, i: int, prior: list[tuple[int, np.ndarray]],
         "prior_raster": rasterize(raster_prior, grid).astype(np.float32),  # (3, H, W)
         "gt_raster": rasterize(truth, grid).astype(np.float32),  # (3, H, W)
         "gt_labels": np.asarray([c for c, _ in truth], np.int64),  # (K,)
+        "paint_seen": np.asarray(bool(frames.paint_seen[i]) if seen is None else seen),  # () bool
         "gt_pts": (np.stack([grid.normalize(p) for _, p in truth]).astype(np.float32)
                    if truth else np.zeros((0, cfg.num_points, 2), np.float32)),  # (K, 20, 2)
     }
@@ -562,7 +581,7 @@ def _to_n_points(p: np.ndarray, n: int) -> np.ndarray:
 # keys that only some samples carry (PGMapNet's sd_raster (1, H, W), memory_raster (3, H, W) and its anchors
 # anchor_pts (A, P, 2), anchor_cls (A,), anchor_valid (A,), computed at batch time by changedet.synth.pg_inputs);
 # stacked when every sample has them
-OPTIONAL_KEYS: tuple[str, ...] = ("sd_raster", "memory_raster") + ANCHOR_KEYS
+OPTIONAL_KEYS: tuple[str, ...] = ("sd_raster", "memory_raster", "paint_seen") + ANCHOR_KEYS
 
 
 def collate(samples: list[dict]) -> dict:
@@ -596,8 +615,8 @@ class FrameSet:
 
     def sample(self, i: int, epoch: int = 0) -> dict:
         capacity = self.cfg.max_prior if self.bias == "train" else self.cfg.eval_prior_capacity
-        prior, truth, sensor = draw_inputs(self.frames, i, self.bias, self._rng(i, epoch), self.cfg, self.grid)
-        return make_sample(self.frames, i, prior, self.cfg, self.grid, capacity, truth, sensor)
+        prior, truth, sensor, seen = draw_inputs(self.frames, i, self.bias, self._rng(i, epoch), self.cfg, self.grid)
+        return make_sample(self.frames, i, prior, self.cfg, self.grid, capacity, truth, sensor, seen)
 
     def batches(self, batch_size: int, shuffle: bool, epoch: int = 0) -> Iterator[dict]:
         """One pass over the set as collated batches (shuffled by (seed, epoch) when asked)."""

@@ -21,20 +21,20 @@ from pathlib import Path
 
 import numpy as np
 import shapely
-from pyarrow import feather
 from shapely.geometry import LineString, Point
 from shapely.geometry.base import BaseGeometry
 
 from changedet.frames.logs import Poses
+from changedet.sensor.channels import FRAME_RATE_HZ
+from changedet.sensor.poses import NS_PER_S, interpolate_poses, read_av2_pose_table
 from mapstore.elements import Lane
 
-NS_PER_S = 1_000_000_000
 NS_PER_DAY = 86_400 * NS_PER_S
 
 
 @dataclass
 class DriveConfig:
-    rate_hz: float = 2.0  # frames per second (issue 3: 2 Hz, the keyframe rate of nuScenes/AV2 map benchmarks)
+    rate_hz: float = FRAME_RATE_HZ  # frames per second (issue 3: 2 Hz, the keyframe rate of nuScenes/AV2 map benchmarks)
     duration_s: float = 60.0  # length of one drive in time; a dead end in the lane graph ends it earlier
     max_length_m: float | None = None  # optional cap on driven distance
     # speed ranges (m/s) by road type (lane.attrs "road" or OSM "highway"); urban 8-14 m/s = 29-50 km/h
@@ -321,38 +321,10 @@ def plan_traversals(
 # ---------------------------------------------------------------- real AV2 poses
 
 
-def quat_to_yaw(qw: np.ndarray, qx: np.ndarray, qy: np.ndarray, qz: np.ndarray) -> np.ndarray:
-    """(N,) yaw (rad, about +z) of unit quaternions (scalar first)."""
-    return np.arctan2(2.0 * (qw * qz + qx * qy), 1.0 - 2.0 * (qy * qy + qz * qz))
-
-
-def read_av2_pose_table(log_dir: Path | str) -> dict[str, np.ndarray]:
-    """The raw columns of ``city_SE3_egovehicle.feather``, sorted by time; ValueError naming the file."""
-    path = Path(log_dir) / "city_SE3_egovehicle.feather"
-    if not path.is_file():
-        raise ValueError(f"{path}: missing (an AV2 log folder holds city_SE3_egovehicle.feather)")
-    t = feather.read_table(path)
-    need = ("timestamp_ns", "qw", "qx", "qy", "qz", "tx_m", "ty_m", "tz_m")
-    missing = [c for c in need if c not in t.column_names]
-    if missing:
-        raise ValueError(f"{path}: lacks columns {', '.join(missing)}")
-    cols = {c: t.column(c).to_numpy() for c in need}
-    order = np.argsort(cols["timestamp_ns"], kind="stable")
-    cols = {c: v[order] for c, v in cols.items()}
-    keep = np.concatenate([[True], np.diff(cols["timestamp_ns"]) > 0])  # drop duplicate timestamps
-    return {c: v[keep] for c, v in cols.items()}
-
-
 def pose_table_at(table: dict[str, np.ndarray], timestamps_ns: np.ndarray) -> Poses:
-    """The poses of a `read_av2_pose_table` table at (F,) timestamps: x, y linear between rows, yaw
-    through the unwrapped angle (no jump at +-pi); city frame."""
-    ts = table["timestamp_ns"].astype(np.int64)
+    """The poses of a `read_av2_pose_table` table at (F,) timestamps (`changedet.sensor.poses.interpolate_poses`)."""
     q = np.asarray(timestamps_ns, dtype=np.int64)
-    yaw = np.unwrap(quat_to_yaw(table["qw"], table["qx"], table["qy"], table["qz"]))
-    rel, q_rel = (ts - ts[0]).astype(np.float64), (q - ts[0]).astype(np.float64)
-    x = np.interp(q_rel, rel, table["tx_m"])
-    y = np.interp(q_rel, rel, table["ty_m"])
-    return Poses(q, x, y, np.angle(np.exp(1j * np.interp(q_rel, rel, yaw))))
+    return Poses(q, *interpolate_poses(table, q))
 
 
 def av2_poses(log_dir: Path | str, rate_hz: float = 2.0) -> Poses:

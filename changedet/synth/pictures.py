@@ -25,7 +25,7 @@ import shapely
 
 from changedet.synth import mix as M
 from changedet.synth.changes import ChangeRecord, apply_world_changes
-from changedet.synth.sensor import (
+from changedet.sensor.synthetic import (
     CH_DENSITY,
     CH_HEIGHT,
     CH_INTENSITY,

@@ -38,7 +38,7 @@ from changedet.synth.changes import ChangeRecord, apply_world_changes
 from changedet.synth.drives import NS_PER_DAY, NS_PER_S, Drive, DriveConfig, LaneGraph, plan_traversals
 from changedet.synth.lane_edits import lanes_after
 from changedet.synth.mix import ChangeMix
-from changedet.synth.sensor import SensorConfig, dashed_flags, observed_mask, render_frame
+from changedet.sensor.synthetic import SensorConfig, dashed_flags, observed_mask, render_frame
 from mapstore.crs import Region
 from mapstore.elements import CLASS_NAMES, Lane, MapElement
 from mapstore.window import WindowIndex
