@@ -270,3 +270,55 @@ def test_cli_conflicts_and_resolve(tmp_path, capsys):
     assert code == 0 and out.startswith("patch P1: applied"), err
     code, out, err = run_cli(["patches", "conflicts", "--db", db, "--json"], capsys)
     assert code == 0 and json.loads(out) == []
+
+
+@pytest.mark.skipif(not (DATA / "opendrive" / "bautzen.xodr.gz").is_file(),
+                    reason="../shared/data/opendrive/bautzen.xodr.gz is absent")
+@pytest.mark.parametrize("keep", ["ours", "theirs"])
+def test_vendor_refresh_on_opendrive(tmp_path, keep):
+    """The vendor refresh scenario on a real map (docs/results.md, "Map deliveries"): bautzen.xodr.gz, 3 patches,
+    a delivery that moves one patched divider and 5 others by 0.3 m."""
+    from mapstore.importers.opendrive import read_opendrive
+
+    res = read_opendrive(DATA / "opendrive" / "bautzen.xodr.gz", "bautzen")
+    divs = sorted((el for el in res.elements if el.cls == 0 and el.geom.length > 20), key=lambda e: e.id)
+    a, b, c = divs[0], divs[len(divs) // 3], divs[2 * len(divs) // 3]
+    p3 = shapely.affinity.translate(c.geom, 0, 1.7)
+    others = [el for el in divs if el.id not in (a.id, b.id, c.id)
+              and shapely.hausdorff_distance(el.geom, p3) > 2.0][:5]
+    with MapStore.open(tmp_path / "map.db") as s:
+        import_delivery(s, res)
+        n_lanes = len(s.lanes("bautzen"))
+        ps = [Patch("P1", "bautzen", [], [Op("replace", a.id, 0, geom=shapely.affinity.translate(a.geom, 0, 0.8),
+                                             old_geom=a.geom, base_hash=s.element_hash(a))], {}, 0.9, "approved"),
+              Patch("P2", "bautzen", [], [Op("retire", b.id, 0, old_geom=b.geom, base_hash=s.element_hash(b))], {},
+                    0.9, "approved"),
+              Patch("P3", "bautzen", [], [Op("add", "P3:n0", 0, geom=p3, attrs={})], {}, 0.9, "approved")]
+        for p in ps:
+            save_patch(s, p)
+            apply_patch(s, p.patch_id)
+        moved = {el.id for el in [a] + others}
+        delivery = replace_elements(res, {i: shapely.affinity.translate for i in moved})
+        rep = import_delivery(s, delivery)
+        now = live_of(s, "bautzen")
+        lost = {el.id for el in delivery.elements} - {b.id} - set(now)
+        n_dup = len(now) - len({(el.cls, shapely.to_wkb(shapely.normalize(el.geom))) for el in now.values()})
+        print(f"bautzen vendor refresh: {len(rep.rebased)} rebased, {len(rep.conflicts)} conflict, {len(lost)} lost, "
+              f"{n_dup} duplicated, {sum(rep.changed.values())} changed, {len(rep.reset_tiles)} tiles re-decided")
+        assert sorted(rep.rebased) == ["P2", "P3"] and list(rep.conflicts) == ["P1"]
+        assert not lost and n_dup == 0 and "P3:n0" in now and b.id not in now
+        assert sum(rep.changed.values()) == 6 and len(s.lanes("bautzen")) == n_lanes
+        resolve_conflict(s, "P1", keep)
+        want = shapely.affinity.translate(a.geom, 0, 0.8 if keep == "ours" else 0.3)
+        assert shapely.equals_exact(live_of(s, "bautzen")[a.id].geom, want, 1e-6)
+        assert not list_conflicts(s)
+
+
+def replace_elements(res: ImportResult, move: dict) -> ImportResult:
+    """The import with the named elements moved 0.3 m north (a vendor's re-survey)."""
+    els = [el.with_geom(move[el.id](el.geom, 0, 0.3)) if el.id in move else el for el in res.elements]
+    return ImportResult(res.region, els, res.lanes, res.sd_roads, source=res.source)
+
+
+def live_of(store: MapStore, region: str) -> dict[str, MapElement]:
+    return {el.id: el for el in store.elements(region)}
