@@ -2,7 +2,8 @@
 
 The machines are offline: no telemetry (`DO_NOT_TRACK=1`), no server analytics
 (`PREFECT_SERVER_ANALYTICS_ENABLED=false`), and Prefect's home (its SQLite database for the
-temporary server, profiles, local result storage) inside the project's data folder instead of
+temporary server, profiles, local result storage) inside the project's cache folder
+(`changedet.paths.project_data_dir`: $CHANGEDET_HOME, else the user cache directory) instead of
 `~/.prefect`; that folder is created first, because the temporary server needs its parent to exist.
 Values already set in the environment win (a test harness, a user's standing server).
 """

@@ -70,7 +70,8 @@ LON_RANGE = (-180.0, 180.0)  # WGS84 longitude, degrees
 LAT_RANGE = (-90.0, 90.0)  # WGS84 latitude, degrees
 
 
-def check_bbox(box: Optional[tuple[float, float, float, float]], opt: str) -> Optional[tuple[float, float, float, float]]:
+def check_bbox(box: Optional[tuple[float, float, float, float]], opt: str, axes: tuple[str, str] = ("X", "Y")
+               ) -> Optional[tuple[float, float, float, float]]:
     """A region-metres XMIN,YMIN,XMAX,YMAX box, or a one-line failure for an inverted or non-finite one."""
     if box is None:
         return None
@@ -78,7 +79,9 @@ def check_bbox(box: Optional[tuple[float, float, float, float]], opt: str) -> Op
     if not all(map(math.isfinite, box)):
         fail(f"{opt} {_fmt_box(box)} holds a value that is not a finite number")
     if xmin > xmax or ymin > ymax:
-        fail(f"{opt} {_fmt_box(box)} is inverted: it needs XMIN <= XMAX and YMIN <= YMAX")
+        a, b = axes
+        fail(f"{opt} {_fmt_box(box)} is inverted: it needs {a}_MIN <= {a}_MAX and {b}_MIN <= {b}_MAX"
+             if a != "X" else f"{opt} {_fmt_box(box)} is inverted: it needs XMIN <= XMAX and YMIN <= YMAX")
     return box
 
 
@@ -89,7 +92,7 @@ def check_wgs84_bbox(box: Optional[tuple[float, float, float, float]], opt: str
     (`mapstore.extent.swapped_wgs84_bbox`)."""
     if box is None:
         return None
-    check_bbox(box, opt)
+    check_bbox(box, opt, ("LON", "LAT"))
     lon0, lat0, lon1, lat1 = box
     lon_ok = all(LON_RANGE[0] <= v <= LON_RANGE[1] for v in (lon0, lon1))
     lat_ok = all(LAT_RANGE[0] <= v <= LAT_RANGE[1] for v in (lat0, lat1))

@@ -174,7 +174,9 @@ def run_cmd(db: Path = typer.Option(..., "--db", help="DuckDB store (the flow is
                                                 "(default models/weights/pgmapnet_tiny.pt) gives the vectors that "
                                                 "build patches, PACE decisions still from PriorMaskMap."),
             frames: str = typer.Option("model", "--frames", help="Frame source: model or oracle (simulated logs)."),
-            out: Optional[Path] = typer.Option(None, "--out", help="Report and GeoJSON folder (default data/runs/<time>)."),
+            out: Optional[Path] = typer.Option(None, "--out", help="Report and GeoJSON folder (default "
+                                                "runs/<time> in $CHANGEDET_HOME, else $XDG_CACHE_HOME/changedet or "
+                                                "~/.cache/changedet)."),
             seed: int = typer.Option(0, "--seed", help="Seed of the oracle's noise."),
             wait_s: Optional[float] = typer.Option(None, "--wait", help="Seconds to wait while another process "
                                                    "holds the store (default: fail at once naming the writer)."),
@@ -265,7 +267,8 @@ def serve_cmd(db: Path = typer.Option(..., "--db", help="DuckDB store."),
               auto_apply: bool = typer.Option(False, "--auto-apply"),
               frames: str = typer.Option("model", "--frames", help="model or oracle."),
               model: Optional[Path] = typer.Option(None, "--model", help="Checkpoint (default: the shipped one)."),
-              out: Optional[Path] = typer.Option(None, "--out", help="Report folder of every run (default data/runs/<time>)."),
+              out: Optional[Path] = typer.Option(None, "--out", help="Report folder of every run (default "
+                                              "runs/<time> in $CHANGEDET_HOME or the user cache directory)."),
               name: str = typer.Option("nightly", "--name", help="Deployment name (nightly/<name>)."),
               verbose: bool = typer.Option(False, "--verbose", help="Show Prefect's own logs.")) -> None:
     """Register the nightly deployment with its cron schedule on a standing Prefect server and serve it."""
@@ -295,7 +298,8 @@ def serve_cmd(db: Path = typer.Option(..., "--db", help="DuckDB store."),
 
 
 @app.command("demo")
-def demo_cmd(out: Optional[Path] = typer.Option(None, "--out", help="Demo folder (default data/demo; replaced)."),
+def demo_cmd(out: Optional[Path] = typer.Option(None, "--out", help="Demo folder (default demo/ in "
+                                                          "$CHANGEDET_HOME or the user cache directory; replaced)."),
              frames: Optional[str] = typer.Option(None, "--frames", help="model or oracle (default: model when "
                                                   "the shipped checkpoint exists)."),
              model: Optional[Path] = typer.Option(None, "--model", help="Checkpoint (default: the shipped one)."),
