@@ -86,9 +86,13 @@ class ChangeBenchConfig:
 
 
 def read_map_source(source: str, region: str = REGION) -> ImportResult:
-    """An ImportResult (region frame, elements, lanes) from anything `changedet import` / `--map` reads.
+    """An ImportResult (region frame, elements, lanes) from anything `changedet import` reads, or procedural[:k].
 
-    ValueError naming the source when it is missing, of an unknown format, or has no lanes to drive on."""
+    The format is `mapstore.sources.detect_format`'s (every command reads maps the same way); an OSM extract
+    (osm:NAME, .osm, .osm.gz, .pbf) becomes the drivable world the scenario engine builds from it. ValueError
+    naming the source when it is missing, of an unknown format, or has no lanes to drive on."""
+    from mapstore.sources import detect_format, read_source
+
     text = str(source)
     if text.startswith("procedural"):
         from changedet.synth.dataset import procedural_worlds
@@ -103,36 +107,25 @@ def read_map_source(source: str, region: str = REGION) -> ImportResult:
         else:  # the default junction world
             w = procedural_world()
         return ImportResult(tmerc_region(region, 24.94, 60.17), w.elements, w.lanes, source=text)
-    if text.startswith("osm:"):
+    fmt = detect_format(text)
+    if fmt == "osm":
         from changedet.synth.osm_world import build_osm_world, osm_source
 
-        reg, w = build_osm_world(osm_source(text), region)
+        reg, w = build_osm_world(osm_source(text) if text.startswith("osm:") else Path(text), region)
         return ImportResult(reg, w.elements, w.lanes, w.sd_roads, source=text)
-    path = Path(text)
-    if not path.exists():
-        raise ValueError(f"{path}: no such map file or folder")
-    if path.is_dir() or (path.suffix == ".json" and path.name.startswith("log_map_archive_")):
-        from mapstore.importers.av2 import read_av2
-
-        res = read_av2(path, region)
-    elif path.suffix == ".osm":
-        from mapstore.importers.lanelet2 import read_lanelet2
-
-        res = read_lanelet2(path, region)
-    elif path.suffix in (".geojson", ".json"):
+    if fmt == "geojson":
         from mapstore.crs import utm_region_at
         from mapstore.elements import DIVIDER, Lane
-        from mapstore.geojson_io import geojson_centroid, read_geojson
+        from mapstore.geojson_io import geojson_centroid
 
-        res = read_geojson(path, utm_region_at(region, *geojson_centroid(path)))
+        res = read_source(text, region, fmt, geojson_region=utm_region_at(region, *geojson_centroid(text)))
         if not res.lanes:  # drives follow the dividers of a map without a lane graph
             res = replace(res, lanes=[Lane(id=f"lane:{e.id}", centerline=e.geom) for e in res.elements
                                       if e.cls == DIVIDER])
     else:
-        raise ValueError(f"{path}: unknown map format (expected an AV2 log folder / map JSON, .osm, .geojson, "
-                         f"osm:NAME or procedural[:k])")
+        res = read_source(text, region, fmt)
     if not res.lanes:
-        raise ValueError(f"{path}: the map has no lanes to drive along")
+        raise ValueError(f"{text}: the map has no lanes to drive along")
     return res
 
 

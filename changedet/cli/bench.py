@@ -73,13 +73,18 @@ def scenario_pictures_cmd(
 
 
 
+# What --map takes (mapstore.sources: one reader for every command); an OSM extract becomes a drivable world.
+_MAP_HELP = ("AV2 log folder / map JSON, Lanelet2 .osm, OpenDRIVE .xodr / .xodr.gz, OSM extract .osm / .osm.gz / "
+             ".pbf or osm:helsinki|osm:kotka, GeoJSON")
 bench_app = typer.Typer(help="Benchmarks: model quality on a map, change detection.", no_args_is_help=True)
 app.add_typer(bench_app, name="bench")
 
 
 @bench_app.command("model")
 def bench_model_cmd(
-    map_path: str = typer.Option(..., "--map", help="AV2 log folder / map JSON, Lanelet2 .osm, GeoJSON, osm:helsinki|osm:kotka."),
+    map_path: str = typer.Option(..., "--map", help="AV2 log folder / map JSON, Lanelet2 .osm, "
+                                 "OpenDRIVE .xodr / .xodr.gz, GeoJSON, osm:helsinki|osm:kotka|osm:PATH (an .osm / "
+                                 ".osm.gz / .pbf extract), procedural[:k]."),
     model: Optional[str] = typer.Option(None, "--model", help="priormaskmap | hrmapnet | noprior | pgmapnet | an ablation "
                                         "(e.g. pgmapnet-nosd) | copy-prior. Default: what --checkpoint holds, else priormaskmap."),
     checkpoint: Optional[Path] = typer.Option(None, "--checkpoint", help="Default: the shipped models/weights/<model>_tiny.pt "
@@ -111,8 +116,7 @@ def bench_model_cmd(
 @bench_app.command("changes")
 def bench_changes_cmd(
     map_paths: list[str] = typer.Option(..., "--map", help="Map to import (repeat --map to import several into "
-                                        "one region): AV2 log folder / map JSON, Lanelet2 .osm, GeoJSON, "
-                                        "osm:helsinki|osm:kotka, procedural[:k]."),
+                                        "one region): " + _MAP_HELP + ", procedural[:k]."),
     changes: int = typer.Option(..., "--changes", help="World changes to apply (TbV mix)."),
     traversals: int = typer.Option(3, "--traversals", help="Nights; each drives every change site once."),
     seed: int = typer.Option(0, "--seed"),
@@ -165,8 +169,8 @@ def bench_changes_cmd(
 
 @bench_app.command("bootstrap")
 def bench_bootstrap_cmd(
-    map_path: str = typer.Option(..., "--map", help="The true world: AV2 log folder / map JSON, Lanelet2 .osm, GeoJSON, "
-                                 "osm:helsinki|osm:PATH, procedural[:k]. The store gets its SD layer only."),
+    map_path: str = typer.Option(..., "--map", help="The true world: " + _MAP_HELP + ", procedural[:k]. "
+                                 "The store gets its SD layer only."),
     nights: int = typer.Option(3, "--nights", help="Nights of drives (one nightly run each)."),
     drives: int = typer.Option(8, "--drives", help="Random drives a night."),
     duration: float = typer.Option(30.0, "--duration", help="Seconds per drive (2 frames a second)."),

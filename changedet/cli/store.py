@@ -17,25 +17,14 @@ NEW_REGION_FRAMES = ("utm", "tmerc")  # --crs choices for a GeoJSON import into 
 
 
 def _read_source(fmt: str, path: str, region: str, store, crs: Optional[str]):
-    """Run the importer for `fmt` (imported lazily, so one missing importer breaks only its format)."""
-    if fmt == "av2":
-        from mapstore.importers.av2 import read_av2
+    """The importer's result for `path` in format `fmt` (mapstore.sources, the reader every command uses); a GeoJSON
+    file goes into the stored region, or with --crs into a new frame at its centroid."""
+    from mapstore.sources import read_source
 
-        return read_av2(path, region)
-    if fmt == "lanelet2":
-        from mapstore.importers.lanelet2 import read_lanelet2
-
-        return read_lanelet2(path, region)
-    if fmt == "osm":
-        from mapstore.importers.osm import read_osm_sd
-
-        return read_osm_sd(path, region)
-    if fmt == "opendrive":
-        from mapstore.importers.opendrive import read_opendrive
-
-        return read_opendrive(path, region)
+    if fmt != "geojson":
+        return read_source(path, region, fmt)
     from mapstore.crs import tmerc_region, utm_region_at
-    from mapstore.geojson_io import geojson_centroid, read_geojson
+    from mapstore.geojson_io import geojson_centroid
 
     if any(r.name == region for r in store.regions()):
         reg = store.get_region(region)
@@ -45,7 +34,7 @@ def _read_source(fmt: str, path: str, region: str, store, crs: Optional[str]):
     else:
         lon, lat = geojson_centroid(path)
         reg = utm_region_at(region, lon, lat) if crs == "utm" else tmerc_region(region, lon, lat)
-    return read_geojson(path, reg)
+    return read_source(path, region, fmt, geojson_region=reg)
 
 
 @app.command("init")
@@ -89,9 +78,10 @@ def _refuse_damaged(db: Path) -> None:
 @app.command("import")
 def import_cmd(fmt: str = typer.Argument(..., metavar="FORMAT",
                                          help="Source format: av2, lanelet2, geojson, osm or opendrive."),
-               path: str = typer.Argument(..., help="AV2 log folder or map JSON, Lanelet2 .osm, GeoJSON file, "
-                                                    "an OSM extract (.pbf/.osm or osm:helsinki), "
-                                                    "or an OpenDRIVE .xodr / .xodr.gz."),
+               path: str = typer.Argument(..., help="AV2 log folder or map JSON (av2), Lanelet2 .osm (lanelet2), "
+                                                    "OpenDRIVE .xodr / .xodr.gz (opendrive), an OSM extract .osm / "
+                                                    ".osm.gz / .pbf or osm:helsinki / osm:kotka (osm), or a "
+                                                    "GeoJSON file (geojson)."),
                db: Path = typer.Option(..., "--db", help="DuckDB store file (created if missing)."),
                region: str = typer.Option(..., "--region", help="Region to import into."),
                crs: Optional[str] = typer.Option(None, "--crs", help="GeoJSON into a NEW region: its frame, "
