@@ -139,11 +139,10 @@ def _import_summary(rep, source: str) -> str:
     if rep.is_noop:
         return (f"unchanged: {rep.region} is unchanged at version {rep.version} (identical content: {source}, "
                 f"{rep.unchanged} elements){skipped}")
-    what = ", ".join(f"{n} {c}" for c, n in ((c, rep.added.get(c, 0) + rep.changed.get(c, 0)) for c in rep.added)
-                     if n) or "no elements"
+    counts = [(c, rep.added.get(c, 0) + rep.changed.get(c, 0)) for c in rep.added]
+    what = ", ".join(f"{n} {c}" for c, n in counts + [("lanes", rep.lanes), ("SD roads", rep.sd_roads)] if n)
     n_changed = sum(rep.changed.values())
-    extra = "".join(f", {n} {k}" for k, n in (("lanes", rep.lanes), ("SD roads", rep.sd_roads)) if n)
-    line = (f"{rep.region}: imported {what}{extra} from {source}"
+    line = (f"{rep.region}: imported {what} from {source}"
             + (f" ({n_changed} changed)" if n_changed else "") + f"{skipped}; version {rep.base_version}")
     if rep.rebased:
         line += f"; rebased {len(rep.rebased)} patch(es) ({', '.join(f'{p} -> version {v}' for p, v in rep.rebased.items())})"
