@@ -7,6 +7,11 @@ against the base, never against the live map, so re-importing identical content 
 patch re-drew an element, and an element the delivery did not change keeps its patch.
 
 Content, not file names, identifies what repeats (`match_delivery`):
+  * importers name element and lane ids after their source (``opendrive:<file stem>:<road>:...``): a delivery
+    whose ids all start with its source and that, with that prefix swapped for an earlier import's source of the
+    same kind, names the base's elements for >= `DeliveryConfig.rename_min_share` of its elements is that
+    source again under another file name: its element and lane ids are renamed to the stored ones, so what it
+    changed is a change of those elements, not new elements beside them;
   * an element whose id the base lacks but whose class and geometry (to 10^-COPY_DECIMALS m, lines in either
     direction) repeat a base element under another id is dropped from the delivery: the same file under
     another name, or an overlapping AV2 archive (`mapstore.importers.drop_copies`, run against the base);
@@ -42,6 +47,10 @@ LOCAL_EDIT_KINDS = ("edited", "retired", "added")  # live row differs from base 
 class DeliveryConfig:
     copy_decimals: int = COPY_DECIMALS  # geometry precision (10^-n m) at which two elements or lanes are one
     #                                     content (the AV2 archives' centimetres; mapstore.importers)
+    rename_min_share: float = 0.8  # share of a delivery's elements whose prefix-swapped ids must name base
+    #   elements for it to be a renamed file of that source: a vendor refresh keeps the ids of most of its
+    #   roads, while two overlapping AV2 archives share well under half of their elements (54 of 143 for
+    #   7fab2350 / 3bffdcff), and their log ids are no file names
 
 
 @dataclass
@@ -53,6 +62,7 @@ class DeliveryDiff:
     old: dict[str, MapElement] = field(default_factory=dict)  # element id -> its base row (for `changed`)
     unchanged: int = 0  # delivered elements equal to their base row
     copies: dict[str, str] = field(default_factory=dict)  # delivered id -> base id it repeats (dropped)
+    renamed_from: str | None = None  # the earlier source this delivery continues under another file name
     lanes: list[Lane] = field(default_factory=list)  # new or changed lanes (ids renamed to stored ones)
     lane_renames: dict[str, str] = field(default_factory=dict)  # delivered lane id -> stored lane id
     roads: list = field(default_factory=list)  # new or changed SD roads
@@ -122,14 +132,48 @@ def _match_lanes(lanes: list[Lane], stored: list[Lane], decimals: int) -> tuple[
     return out, renames
 
 
-def match_delivery(store: MapStore, region: str, result: ImportResult,
-                   cfg: DeliveryConfig = DeliveryConfig()) -> tuple[ImportResult, dict[str, str], dict[str, str]]:
-    """The delivery without elements that repeat base elements under other ids, its lanes renamed to the stored
-    lanes they repeat; and ({dropped element id: base id}, {renamed lane id: stored id}). See the module docstring."""
-    base = [el for el, _ in base_rows(store, region).values()]
-    kept, copies = drop_copies(result, base, cfg.copy_decimals)
+def _swap(i: str, new: str, old: str) -> str:
+    """Id `i` of source `new` named after source `old` (the prefix swapped)."""
+    return old + i[len(new):] if i.startswith(new + ":") else i
+
+
+def renamed_source(store: MapStore, region: str, result: ImportResult, base_ids: set[str],
+                   cfg: DeliveryConfig = DeliveryConfig()) -> str | None:
+    """The earlier import source that `result` continues under another file name (module docstring), or None."""
+    new = result.source
+    if not new or not result.elements or not all(el.id.startswith(new + ":") for el in result.elements):
+        return None
+    kind = new.split(":")[0] if ":" in new else ""
+    for (old,) in store.con.execute(sql_files.query("delivery_import_sources"), {"region": region}).fetchall():
+        if old == new or (old.split(":")[0] if ":" in old else "") != kind:
+            continue
+        hits = sum(_swap(el.id, new, old) in base_ids for el in result.elements)
+        if hits >= cfg.rename_min_share * len(result.elements):
+            return old
+    return None
+
+
+def rename_source(result: ImportResult, old: str) -> ImportResult:
+    """`result` with its element and lane ids (and successors) named after source `old` instead of its own."""
+    new = result.source
+    els = [replace(el, id=_swap(el.id, new, old), attrs=dict(el.attrs)) for el in result.elements]
+    lanes = [replace(ln, id=_swap(ln.id, new, old), successors=[_swap(x, new, old) for x in ln.successors],
+                     attrs=dict(ln.attrs)) for ln in result.lanes]
+    return replace(result, elements=els, lanes=lanes)
+
+
+def match_delivery(store: MapStore, region: str, result: ImportResult, cfg: DeliveryConfig = DeliveryConfig()
+                   ) -> tuple[ImportResult, dict[str, str], dict[str, str], str | None]:
+    """The delivery with its ids named after the source it continues (`renamed_source`), without elements that
+    repeat base elements under other ids, its lanes renamed to the stored lanes they repeat; and ({dropped element
+    id: base id}, {renamed lane id: stored id}, the source it continues or None). See the module docstring."""
+    rows = base_rows(store, region)
+    old = renamed_source(store, region, result, set(rows), cfg)
+    if old is not None:
+        result = rename_source(result, old)
+    kept, copies = drop_copies(result, [el for el, _ in rows.values()], cfg.copy_decimals)
     lanes, renames = _match_lanes(result.lanes, store.lanes(region), cfg.copy_decimals)
-    return replace(kept, lanes=lanes), copies, renames
+    return replace(kept, lanes=lanes), copies, renames, old
 
 
 def diff_delivery(store: MapStore, region: str, result: ImportResult,
@@ -137,9 +181,9 @@ def diff_delivery(store: MapStore, region: str, result: ImportResult,
     """Match the delivery by content (`match_delivery`) and diff it against the region's base."""
     from mapstore.store import MapStore as _Store
 
-    matched, copies, renames = match_delivery(store, region, result, cfg)
+    matched, copies, renames, renamed_from = match_delivery(store, region, result, cfg)
     base = base_rows(store, region)
-    diff = DeliveryDiff(copies=copies, lane_renames=renames)
+    diff = DeliveryDiff(copies=copies, lane_renames=renames, renamed_from=renamed_from)
     for el in matched.elements:
         row = base.get(el.id)
         if row is None:
@@ -227,5 +271,7 @@ __all__ = [
     "diff_delivery",
     "local_edits",
     "match_delivery",
+    "rename_source",
+    "renamed_source",
     "write_base",
 ]

@@ -20,6 +20,7 @@ from changedet.patches.model import Patch
 from changedet.patches.rebase import import_delivery, list_conflicts, resolve_conflict
 from mapstore import tiles
 from mapstore.crs import av2_city_region
+from mapstore.delivery import rename_source
 from mapstore.elements import Lane, MapElement
 from mapstore.importers import ImportResult
 from mapstore.store import MapStore, StoreError
@@ -45,7 +46,7 @@ def vendor_map(prefix: str = "v", changed: dict[int, float] | None = None) -> Im
             MapElement(f"{prefix}:c0", 1, Polygon([(120, 0), (124, 0), (124, 20), (120, 20)]), {})]
     lanes = [Lane(f"{prefix}:l{k}", LineString([(60 * k, 4), (60 * k + 60, 4)]), 3.5,
                   [f"{prefix}:l{k + 1}"] if k < 2 else []) for k in range(3)]
-    return ImportResult(FRAME, els, lanes, source=f"vendor:{prefix}")
+    return ImportResult(FRAME, els, lanes, source=prefix)  # ids start with their source, as importers name them
 
 
 def live(store: MapStore) -> dict[str, MapElement]:
@@ -115,10 +116,24 @@ def test_reimporting_identical_content_after_patches_is_a_noop(store):
 def test_the_same_content_under_another_file_name_adds_nothing(store):
     three_patches(store)
     v = store.current_version(REGION)
-    rep = import_delivery(store, vendor_map(prefix="renamed"))
-    assert rep.is_noop and rep.copies == N_DIVIDERS + 3 and rep.lane_renames == 3
+    rep = import_delivery(store, vendor_map(prefix="renamed"))  # ids named after the file: renamed back
+    assert rep.is_noop and rep.renamed_from == "v" and rep.unchanged == N_DIVIDERS + 3
+    other = vendor_map(prefix="renamed")
+    other.source = "elsewhere"  # ids that do not follow the source: matched by content
+    rep = import_delivery(store, other)
+    assert rep.is_noop and rep.renamed_from is None and rep.copies == N_DIVIDERS + 3 and rep.lane_renames == 3
     assert store.current_version(REGION) == v
     assert len(store.lanes(REGION)) == 3 and not any(i.startswith("renamed") for i in live(store))
+    no_duplicates(store)
+
+
+def test_a_refresh_under_another_file_name_changes_the_stored_elements(store):
+    three_patches(store)
+    rep = import_delivery(store, vendor_map(prefix="v-2025", changed={1: 0.3, 5: 0.5}))
+    assert rep.changed["divider"] == 2 and sum(rep.added.values()) == 0 and rep.lanes == 0
+    assert list(rep.conflicts) == ["P1"] and sorted(rep.rebased) == ["P2", "P3"]
+    assert not any(i.startswith("v-2025") for i in live(store)) and len(store.lanes(REGION)) == 3
+    assert shapely.equals(live(store)["v:d5"].geom, divider(5, 0.5))
     no_duplicates(store)
 
 
@@ -274,10 +289,10 @@ def test_cli_conflicts_and_resolve(tmp_path, capsys):
 
 @pytest.mark.skipif(not (DATA / "opendrive" / "bautzen.xodr.gz").is_file(),
                     reason="../shared/data/opendrive/bautzen.xodr.gz is absent")
-@pytest.mark.parametrize("keep", ["ours", "theirs"])
-def test_vendor_refresh_on_opendrive(tmp_path, keep):
+@pytest.mark.parametrize("keep, renamed", [("ours", False), ("theirs", True)])
+def test_vendor_refresh_on_opendrive(tmp_path, keep, renamed):
     """The vendor refresh scenario on a real map (docs/results.md, "Map deliveries"): bautzen.xodr.gz, 3 patches,
-    a delivery that moves one patched divider and 5 others by 0.3 m."""
+    a delivery that moves one patched divider and 5 others by 0.3 m (`renamed`: as bautzen-2025.xodr.gz)."""
     from mapstore.importers.opendrive import read_opendrive
 
     res = read_opendrive(DATA / "opendrive" / "bautzen.xodr.gz", "bautzen")
@@ -299,9 +314,12 @@ def test_vendor_refresh_on_opendrive(tmp_path, keep):
             apply_patch(s, p.patch_id)
         moved = {el.id for el in [a] + others}
         delivery = replace_elements(res, {i: shapely.affinity.translate for i in moved})
+        if renamed:  # the importer names ids after the file: opendrive:bautzen-2025:...
+            delivery = rename_source(delivery, "opendrive:bautzen-2025")
+            delivery.source = "opendrive:bautzen-2025"
         rep = import_delivery(s, delivery)
         now = live_of(s, "bautzen")
-        lost = {el.id for el in delivery.elements} - {b.id} - set(now)
+        lost = {el.id for el in res.elements} - {b.id} - set(now)
         n_dup = len(now) - len({(el.cls, shapely.to_wkb(shapely.normalize(el.geom))) for el in now.values()})
         print(f"bautzen vendor refresh: {len(rep.rebased)} rebased, {len(rep.conflicts)} conflict, {len(lost)} lost, "
               f"{n_dup} duplicated, {sum(rep.changed.values())} changed, {len(rep.reset_tiles)} tiles re-decided")

@@ -136,9 +136,12 @@ def import_cmd(fmt: str = typer.Argument(..., metavar="FORMAT",
 def _import_summary(rep, source: str) -> str:
     """The one-line report of an import (changedet.patches.rebase.DeliveryReport)."""
     skipped = f"; skipped {rep.copies} elements already in the region under other ids" if rep.copies else ""
+    if rep.renamed_from:
+        source = f"{source} (the ids of {rep.renamed_from}: the same source under another file name)"
     if rep.is_noop:
+        under = f", {rep.copies} of them under other ids" if rep.copies else ""
         return (f"unchanged: {rep.region} is unchanged at version {rep.version} (identical content: {source}, "
-                f"{rep.unchanged} elements){skipped}")
+                f"{rep.unchanged + rep.copies} elements{under})")
     counts = [(c, rep.added.get(c, 0) + rep.changed.get(c, 0)) for c in rep.added]
     what = ", ".join(f"{n} {c}" for c, n in counts + [("lanes", rep.lanes), ("SD roads", rep.sd_roads)] if n)
     n_changed = sum(rep.changed.values())

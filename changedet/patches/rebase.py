@@ -73,6 +73,7 @@ class DeliveryReport:
     copies: int = 0  # delivered elements that repeat base elements under other ids (skipped)
     lanes: int = 0  # new or changed lanes
     lane_renames: int = 0  # delivered lanes that are stored lanes under other ids
+    renamed_from: str | None = None  # the earlier source the delivery continues under another file name
     sd_roads: int = 0
     rebased: dict[str, int] = field(default_factory=dict)  # patch id -> its new version
     conflicts: dict[str, list[str]] = field(default_factory=dict)  # patch id -> reasons
@@ -89,7 +90,7 @@ class DeliveryReport:
                 "imported": {c: n + self.changed.get(c, 0) for c, n in self.added.items()}, "added": self.added,
                 "changed": self.changed, "unchanged": self.unchanged,
                 "copies_skipped": self.copies, "lanes": self.lanes, "lanes_matched": self.lane_renames,
-                "sd_roads": self.sd_roads, "rebased": self.rebased, "conflicts": self.conflicts,
+                "sd_roads": self.sd_roads, "renamed_from": self.renamed_from, "rebased": self.rebased, "conflicts": self.conflicts,
                 "overwritten_local_edits": self.overwritten, "reset_tiles": self.reset_tiles}
 
 
@@ -210,7 +211,8 @@ def import_delivery(store: MapStore, result: ImportResult, region: str | None = 
         before = store.current_version(reg.name)
         diff = diff_delivery(store, reg.name, result, cfg.delivery)
         report = DeliveryReport(reg.name, result.source, before, before, unchanged=diff.unchanged,
-                                copies=len(diff.copies), lane_renames=len(diff.lane_renames))
+                                copies=len(diff.copies), lane_renames=len(diff.lane_renames),
+                                renamed_from=diff.renamed_from)
         if diff.is_empty():
             return report
         applied = sorted(list_patches(store, reg.name, "applied"), key=lambda p: p.applied_version or 0)
