@@ -81,4 +81,18 @@ def frame_stats(frame: np.ndarray, vectors: Sequence, cfg: StatsConfig = StatsCo
     return out
 
 
-__all__ = ["STAT_KEYS", "StatsConfig", "frame_stats"]
+def ground_ring_radii(points: np.ndarray, laser: np.ndarray, hag: np.ndarray, sensor_xy: tuple[float, float],
+                      ground_band_m: float = 0.2, min_points: int = 50) -> np.ndarray:
+    """Where each beam of a spinning lidar meets the ground: the median horizontal range from the sensor of
+    the ground returns (|height above ground| < ground_band_m) of every laser with >= min_points of them.
+
+    points (N, >=2) ego x, y; laser (N,) laser number; hag (N,). Returns the radii (m), sorted: what
+    `SensorConfig.ring_radii_m` models (measured on the choice log, 7fab2350; adcf7d18 agrees within ~8 %)."""
+    r = np.hypot(points[:, 0] - sensor_xy[0], points[:, 1] - sensor_xy[1])
+    ground = np.abs(hag) < ground_band_m
+    out = [float(np.median(r[ground & (laser == k)])) for k in np.unique(laser)
+           if int((ground & (laser == k)).sum()) >= min_points]
+    return np.sort(np.asarray(out))
+
+
+__all__ = ["STAT_KEYS", "StatsConfig", "frame_stats", "ground_ring_radii"]

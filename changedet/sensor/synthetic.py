@@ -563,6 +563,8 @@ def _facades(items, rng: np.random.Generator, cfg: SensorConfig, grid: BEVGrid, 
     n_bins = cfg.azimuth_bins
     first = np.full(n_bins, np.inf, dtype=np.float32)  # (A,) range of the kerb along each azimuth bin
     np.minimum.at(first, geo.az_bin[kr, kc], geo.rng_m[kr, kc])
+    # a far kerb cell spans about one bin: close the bins its centre missed with their neighbours' range
+    first = np.minimum(first, np.minimum(np.roll(first, 1), np.roll(first, -1)))
     n_sec = max(1, round(360.0 / cfg.facade_sector_deg))
     sec = (np.arange(n_bins) * n_sec) // n_bins  # (A,) sector of each bin
     present = rng.random(n_sec) < cfg.facade_prob
