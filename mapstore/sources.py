@@ -77,9 +77,10 @@ def detect_format(source: str | Path, cfg: SourceConfig = SourceConfig()) -> str
     raise ValueError(f"{path}: unknown map format (expected {FORMATS_TEXT})")
 
 
-def read_source(source: str | Path, region: str, fmt: str | None = None,
+def read_source(source: str | Path, region: str | None = None, fmt: str | None = None,
                 geojson_region: Region | None = None) -> ImportResult:
-    """The importer's result for a map source (`fmt` None: `detect_format`) in a region named `region`.
+    """The importer's result for a map source (`fmt` None: `detect_format`) in a region named `region` (None: the
+    importer's own name for it, e.g. the AV2 city or ``opendrive_<stem>``).
 
     A GeoJSON file has no metric frame: pass `geojson_region` (the caller picks it, e.g. the stored region or a
     UTM frame at the data's centroid). Raises ValueError / ImportFormatError / FileNotFoundError naming the file."""
@@ -94,11 +95,11 @@ def read_source(source: str | Path, region: str, fmt: str | None = None,
     if fmt == "lanelet2":
         from mapstore.importers.lanelet2 import read_lanelet2
 
-        return read_lanelet2(text, region)
+        return read_lanelet2(text) if region is None else read_lanelet2(text, region)
     if fmt == "osm":
         from mapstore.importers.osm import read_osm_sd
 
-        return read_osm_sd(text, region)
+        return read_osm_sd(text) if region is None else read_osm_sd(text, region)
     if fmt == "opendrive":
         from mapstore.importers.opendrive import read_opendrive
 

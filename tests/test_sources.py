@@ -45,6 +45,7 @@ def test_the_change_benchmark_reads_what_import_reads():
         res = read_map_source(str(src), "r")
         assert res.elements and res.lanes, src
     assert detect_format(DATA / "lanelet2" / "mapping_example.osm") == "lanelet2"
+    assert read_source(DATA / "opendrive" / "bautzen.xodr.gz").region.name == "opendrive_bautzen"  # its own name
 
 
 @pytest.mark.parametrize("args", [["bench", "changes", "--help"], ["bench", "bootstrap", "--help"],
