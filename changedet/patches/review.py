@@ -388,8 +388,8 @@ table { border-collapse: collapse; margin: 0.5em 0; }
 td, th { border: 1px solid #ccc; padding: 3px 8px; font-size: 0.9em; text-align: left; vertical-align: top; }
 .status { font-weight: bold; padding: 1px 6px; border-radius: 3px; background: #eee; }
 .status-approved, .status-applied { background: #d3f9d8; }
-.status-needs_review, .status-candidate { background: #fff3bf; }
-.status-rejected, .status-rolled_back { background: #ffe3e3; }
+.status-needs_review, .status-candidate, .status-conflict { background: #fff3bf; }
+.status-rejected, .status-rolled_back, .status-superseded { background: #ffe3e3; }
 tr.dropped { color: #888; }
 section { border-top: 2px solid #ddd; margin-top: 1.5em; padding-top: 0.5em; }
 img { max-width: 100%; border: 1px solid #ccc; }
