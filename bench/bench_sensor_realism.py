@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from changedet.paths import shared_data_dir
-from changedet.sensor.realism import RealismConfig, av2_sensor_logs, log_pairs, pace_shares, picture
+from changedet.bench.sensor_realism import RealismConfig, av2_sensor_logs, log_pairs, pace_shares, picture
 
 CHOICE_LOGS = ("7fab2350",)  # parameters and recipe chosen on these; every other log is held out
 SHOWN = ("observed", "above_ground", "contrast", "points_per_cell", "int_q50", "int_q90", "int_q99")

@@ -6,6 +6,7 @@
   synthetic.py  the renderer: a lidar-style frame of a map around a pose, with the world around the road
   randomize.py  one sensor drawn per training frame (domain randomisation)
   stats.py      the statistics that compare a real frame with the synthetic one at its pose
+                (changedet/bench/sensor_realism.py puts them side by side with the network's answers)
 
 `frames/` (real logs, inference) and `synth/` (scenarios, training frames) both read from here.
 """
