@@ -28,24 +28,27 @@ def _wgs84(lon: float, lat: float) -> str:
     return f"{lon - NEAR_DEG},{lat - NEAR_DEG},{lon + NEAR_DEG},{lat + NEAR_DEG}"
 
 
+USAGE = 2  # a box malformed whatever the data is a usage error (exit 2); one that the data refutes fails (exit 1)
 REFUSED = [
-    (["--version", "0"], "has no map version 0"),
-    (["--version", "2"], "has no map version 2"),
-    (["--bbox", "100,0,-100,50"], "--bbox 100,0,-100,50 is inverted"),
-    (["--bbox", "0,nan,10,10"], "not a finite number"),
-    (["--wgs84-bbox", f"{LON + 1},{LAT},{LON},{LAT + 1}"], "is inverted"),
-    (["--wgs84-bbox", _wgs84(LAT, LON)], "read as LAT,LON"),  # lat/lon swapped, still a valid WGS84 box
-    (["--wgs84-bbox", "10,100,11,101"], "looks like LAT,LON order"),  # latitudes out of range
-    (["--wgs84-bbox", "190,10,191,11"], "outside WGS84"),
+    (["--version", "0"], "has no map version 0", 1),
+    (["--version", "2"], "has no map version 2", 1),
+    (["--bbox", "100,0,-100,50"], "--bbox 100,0,-100,50 is inverted", USAGE),
+    (["--bbox", "0,nan,10,10"], "not a finite number", USAGE),
+    (["--bbox", "1,2,3"], "needs four comma-separated numbers", USAGE),
+    (["--wgs84-bbox", f"{LON + 1},{LAT},{LON},{LAT + 1}"], "is inverted", USAGE),
+    (["--wgs84-bbox", _wgs84(LAT, LON)], "read as LAT,LON", 1),  # lat/lon swapped, still a valid WGS84 box
+    (["--wgs84-bbox", "10,100,11,101"], "looks like LAT,LON order", USAGE),  # latitudes out of range
+    (["--wgs84-bbox", "190,10,191,11"], "outside WGS84", USAGE),
 ]
 
 
-@pytest.mark.parametrize("extra,message", REFUSED, ids=[" ".join(e) for e, _ in REFUSED])
-def test_export_refuses_in_one_line(monkeypatch, capsys, tmp_path, proc_db, extra, message):  # noqa: F811
+@pytest.mark.parametrize("extra,message,want", REFUSED, ids=[" ".join(e) for e, _, _ in REFUSED])
+def test_export_refuses_in_one_line(monkeypatch, capsys, tmp_path, proc_db, extra, message, want):  # noqa: F811
     before = checksum(proc_db)
     out = tmp_path / "out.geojson"
     code, _, err = run(monkeypatch, capsys, "export", "--db", proc_db, "--region", REGION, *extra, out)
-    one_line_error(code, err, message)
+    one_line_error(1, err, message)  # one line naming the option and the value
+    assert code == want, err
     assert not out.exists() and checksum(proc_db) == before
 
 
@@ -79,6 +82,19 @@ def test_usage_errors_exit_2(monkeypatch, capsys, args):
     code, _, err = run(monkeypatch, capsys, *args)
     assert code == 2, (code, err)
     assert "Usage:" in err
+
+
+@pytest.mark.parametrize("args", [
+    ["tiles", "--db", "x.db", "--state", "weird"],
+    ["run", "--db", "{db}", "--logs", "x", "--frames", "bogus"],
+    ["logs", "list", "--db", "x.db", "--status", "broken"],
+    ["logs", "import", "av2", "x", "--db", "{db}", "--region", "r", "--out", "o", "--rate-hz", "0"],
+    ["sql", "--db", "x.db"],  # neither a query nor --named
+    ["train", "--out", "x.pt", "--stage", "middle"],
+])
+def test_option_values_out_of_their_choices_exit_2_in_one_line(monkeypatch, capsys, proc_db, args):  # noqa: F811
+    code, _, err = run(monkeypatch, capsys, *[a.format(db=proc_db) for a in args])
+    assert code == 2 and err.startswith("error: ") and err.count("\n") == 1, (code, err)
 
 
 @pytest.mark.parametrize("command", [["tiles"], ["run"], ["logs", "list"], ["store", "check"], ["export"]])

@@ -72,7 +72,7 @@ def test_tiles_lists_states_with_wgs84_bounds(monkeypatch, capsys, db):
     code, out, _ = run(monkeypatch, capsys, "tiles", "--db", db)
     assert code == 0 and "changed" in out and "(1 row)" in out
     code, _, err = run(monkeypatch, capsys, "tiles", "--db", db, "--state", "weird")
-    one_line_error(code, err, "--state must be one of")
+    assert code == 2 and err.startswith("error: --state must be one of") and err.count("\n") == 1, err  # usage
     code, _, err = run(monkeypatch, capsys, "tiles", "--db", db, "--region", "nowhere")
     one_line_error(code, err, "unknown region 'nowhere'")
 

@@ -151,12 +151,13 @@ def _main(monkeypatch, capsys, *args) -> tuple[int, str, str]:
 
 def test_cli_run_error_paths(flow_world, tmp_path, monkeypatch, capsys):
     db, logs = flow_world.prior_db, flow_world.logs
-    for args, msg in ((["--frames", "bogus"], "--frames must be one of"),
-                      (["--runner", "bogus", "--frames", "oracle"], "unknown task runner"),
-                      (["--model", tmp_path / "none.pt"], "no model checkpoint"),
-                      (["--runner", "thread", "--address", "tcp://x:1", "--frames", "oracle"], "--address needs")):
+    for args, msg, want in ((["--frames", "bogus"], "--frames must be one of", 2),  # a usage error: exit 2
+                            (["--runner", "bogus", "--frames", "oracle"], "unknown task runner", 1),
+                            (["--model", tmp_path / "none.pt"], "no model checkpoint", 1),
+                            (["--runner", "thread", "--address", "tcp://x:1", "--frames", "oracle"], "--address needs",
+                             1)):
         code, _, err = _main(monkeypatch, capsys, "run", "--db", db, "--logs", logs, *args)
-        assert code == 1 and msg in err and err.startswith("error: ") and err.count("\n") == 1, err
+        assert code == want and msg in err and err.startswith("error: ") and err.count("\n") == 1, err
     code, _, err = _main(monkeypatch, capsys, "run", "--db", tmp_path / "missing.duckdb", "--logs", logs)
     assert code == 1 and "no store" in err
     code, _, _ = _main(monkeypatch, capsys, "run", "--db", db)

@@ -72,7 +72,7 @@ def test_logs_list_shows_state_and_reason(monkeypatch, capsys, night_db):
     code, out, _ = run(monkeypatch, capsys, "logs", "list", "--db", db, "--status", "quarantined")
     assert code == 0 and "drive-cut" in out and "drive-ok" not in out and "logs retry" in out
     code, _, err = run(monkeypatch, capsys, "logs", "list", "--db", db, "--status", "broken")
-    one_line_error(code, err, "--status")
+    assert code == 2 and err.startswith("error: --status must be one of") and err.count("\n") == 1, err  # usage
     assert checksum(db) == before  # listing is read-only
 
 
@@ -142,7 +142,7 @@ def test_a_store_from_before_the_fingerprint_migrates_and_keeps_its_quarantine(t
     with MapStore.open(db) as store:  # make it a schema-5 store again
         store.con.execute("UPDATE logs SET fingerprint = NULL")
         store.con.execute("ALTER TABLE logs DROP COLUMN fingerprint")
-        store.con.execute("DELETE FROM schema_migrations WHERE version = 6")
+        store.con.execute("DELETE FROM schema_migrations WHERE version >= 6")  # later ones re-run on the open
         assert store.schema_version() == 5
     with MapStore.open(db) as store:  # writable open: migration 006 runs
         assert store.schema_version() >= 6

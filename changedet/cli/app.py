@@ -48,8 +48,18 @@ class CLIError(Exception):
     """A failure to report in one line with exit code 1."""
 
 
+class CLIUsageError(CLIError):
+    """A command line that asks for something impossible whatever the data (an option value out of its choices or
+    range, a malformed box): one line with exit code 2, as click's own usage errors."""
+
+
 def fail(msg: str) -> None:
     raise CLIError(msg)
+
+
+def usage(msg: str) -> None:
+    """Fail as a usage error: one line, exit code 2 (README: 1 for failures, 2 for usage)."""
+    raise CLIUsageError(msg)
 
 
 def echo_json(obj) -> None:
@@ -77,10 +87,10 @@ def check_bbox(box: Optional[tuple[float, float, float, float]], opt: str, axes:
         return None
     xmin, ymin, xmax, ymax = box
     if not all(map(math.isfinite, box)):
-        fail(f"{opt} {_fmt_box(box)} holds a value that is not a finite number")
+        usage(f"{opt} {_fmt_box(box)} holds a value that is not a finite number")
     if xmin > xmax or ymin > ymax:
         a, b = axes
-        fail(f"{opt} {_fmt_box(box)} is inverted: it needs {a}_MIN <= {a}_MAX and {b}_MIN <= {b}_MAX"
+        usage(f"{opt} {_fmt_box(box)} is inverted: it needs {a}_MIN <= {a}_MAX and {b}_MIN <= {b}_MAX"
              if a != "X" else f"{opt} {_fmt_box(box)} is inverted: it needs XMIN <= XMAX and YMIN <= YMAX")
     return box
 
@@ -97,10 +107,10 @@ def check_wgs84_bbox(box: Optional[tuple[float, float, float, float]], opt: str
     lon_ok = all(LON_RANGE[0] <= v <= LON_RANGE[1] for v in (lon0, lon1))
     lat_ok = all(LAT_RANGE[0] <= v <= LAT_RANGE[1] for v in (lat0, lat1))
     if not lat_ok and all(LAT_RANGE[0] <= v <= LAT_RANGE[1] for v in (lon0, lon1)):
-        fail(f"{opt} {_fmt_box(box)} has latitudes outside -90..90: it looks like LAT,LON order; give "
+        usage(f"{opt} {_fmt_box(box)} has latitudes outside -90..90: it looks like LAT,LON order; give "
              f"LON_MIN,LAT_MIN,LON_MAX,LAT_MAX")
     if not (lon_ok and lat_ok):
-        fail(f"{opt} {_fmt_box(box)} is outside WGS84 (longitudes -180..180, latitudes -90..90)")
+        usage(f"{opt} {_fmt_box(box)} is outside WGS84 (longitudes -180..180, latitudes -90..90)")
     return box
 
 
@@ -126,7 +136,7 @@ def _floats4(text: Optional[str], opt: str) -> Optional[tuple[float, float, floa
     except ValueError:
         vals = ()
     if len(vals) != 4:
-        fail(f"{opt} needs four comma-separated numbers XMIN,YMIN,XMAX,YMAX, got {text!r}")
+        usage(f"{opt} needs four comma-separated numbers XMIN,YMIN,XMAX,YMAX, got {text!r}")
     return vals  # type: ignore[return-value]
 
 
@@ -157,6 +167,9 @@ def _quiet_prefect(verbose: bool) -> None:
 def main() -> None:
     try:
         app(standalone_mode=False)
+    except CLIUsageError as e:
+        typer.echo(f"error: {one_line(e)}", err=True)
+        sys.exit(2)
     except CLIError as e:
         typer.echo(f"error: {one_line(e)}", err=True)
         sys.exit(1)

@@ -7,7 +7,7 @@ from typing import Optional
 
 import typer
 
-from changedet.cli.app import _quiet_prefect, app, echo_json, fail
+from changedet.cli.app import _quiet_prefect, app, echo_json, fail, usage
 
 # ---- simulate, the nightly flow, its schedule, the demo (issues 3 and 7) ----
 
@@ -36,7 +36,7 @@ def simulate_cmd(db: Path = typer.Option(..., "--db", help="DuckDB store with th
     from mapstore.store import MapStore, StoreError
 
     if duration <= 0:
-        fail(f"--duration must be > 0 seconds, got {duration}")
+        usage(f"--duration must be > 0 seconds, got {duration}")
     try:
         cfg = SimulateConfig(n_changes=changes, n_drives=drives, nights=nights, seed=seed,
                              mix=parse_mix(mix) if mix is not None else None, drive=DriveConfig(duration_s=duration))
@@ -74,7 +74,7 @@ def logs_list_cmd(db: Path = typer.Option(..., "--db", help="DuckDB store (opene
     from mapstore.store import MapStore, StoreError
 
     if status is not None and status not in LOG_STATES:
-        fail(f"--status must be one of {', '.join(LOG_STATES)}, got {status!r}")
+        usage(f"--status must be one of {', '.join(LOG_STATES)}, got {status!r}")
     try:
         with MapStore.open(db, read_only=True, wait_s=wait_s) as store:
             recs = list_logs(store, status)
@@ -140,7 +140,7 @@ def logs_import_cmd(fmt: str = typer.Argument(..., metavar="FORMAT", help="Senso
     if fmt not in LOG_IMPORT_FORMATS:
         fail(f"unknown log format {fmt!r}; expected one of {', '.join(LOG_IMPORT_FORMATS)}")
     if rate_hz <= 0:
-        fail(f"--rate-hz must be > 0, got {rate_hz}")
+        usage(f"--rate-hz must be > 0, got {rate_hz}")
     if not db.is_file():
         fail(f"no store at {db} (create it with `changedet init --db {db}` and import the region's map)")
     try:
@@ -197,7 +197,7 @@ def run_cmd(db: Path = typer.Option(..., "--db", help="DuckDB store (the flow is
     from mapstore.store import StoreError
 
     if frames not in FRAME_SOURCES:
-        fail(f"--frames must be one of {', '.join(FRAME_SOURCES)}, got {frames!r}")
+        usage(f"--frames must be one of {', '.join(FRAME_SOURCES)}, got {frames!r}")
     try:
         report = run_nightly(db, logs, runner=runner, workers=workers, address=address, auto_apply=auto_apply,
                              frames=frames, model=model, out=out, seed=seed, wait_s=wait_s)
@@ -280,7 +280,7 @@ def serve_cmd(db: Path = typer.Option(..., "--db", help="DuckDB store."),
     from flows.serve import NO_SERVER_WARNING, NoServerWarning, api_url, build_deployment, serve
 
     if frames not in FRAME_SOURCES:
-        fail(f"--frames must be one of {', '.join(FRAME_SOURCES)}, got {frames!r}")
+        usage(f"--frames must be one of {', '.join(FRAME_SOURCES)}, got {frames!r}")
     try:
         make_task_runner(runner, workers, address)
         build_deployment(db, logs, cron, timezone, runner, workers, address, auto_apply, frames, model, out, name)
@@ -329,7 +329,7 @@ def demo_cmd(out: Optional[Path] = typer.Option(None, "--out", help="Demo folder
             echo_json(res)
         return
     if frames is not None and frames not in FRAME_SOURCES:
-        fail(f"--frames must be one of {', '.join(FRAME_SOURCES)}, got {frames!r}")
+        usage(f"--frames must be one of {', '.join(FRAME_SOURCES)}, got {frames!r}")
     try:
         res = run_demo(run_nightly, out=out, frames=frames, to_stderr=as_json, model=model)
     except FrameSourceError as e:

@@ -7,7 +7,7 @@ from typing import Optional
 
 import typer
 
-from changedet.cli.app import _floats4, _table_text, app, echo_json, fail
+from changedet.cli.app import _floats4, _table_text, app, echo_json, fail, usage
 
 # ---- map store: init / import / export (issue 2) ----
 
@@ -181,7 +181,7 @@ def export_cmd(out: Path = typer.Argument(..., help="Output GeoJSON file."),
     try:
         tile_ids = None if tiles is None else [int(t) for t in tiles.split(",") if t.strip()]
     except ValueError:
-        fail(f"--tiles needs comma-separated integer tile ids, got {tiles!r}")
+        usage(f"--tiles needs comma-separated integer tile ids, got {tiles!r}")
     check_out_folder(out)
     try:
         with MapStore.open(db, read_only=True, wait_s=wait_s) as store:
@@ -222,7 +222,7 @@ def tiles_cmd(db: Path = typer.Option(..., "--db", help="DuckDB store file."),
 
     states = ("unchanged", "suspect", "changed", "patched")
     if state is not None and state not in states:
-        fail(f"--state must be one of {', '.join(states)}, got {state!r}")
+        usage(f"--state must be one of {', '.join(states)}, got {state!r}")
     try:
         with MapStore.open(db, read_only=True, wait_s=wait_s) as store:
             if region is not None:
@@ -269,7 +269,7 @@ def sql_cmd(query: Optional[str] = typer.Argument(None, help="One SELECT stateme
     from mapstore.store import StoreError
 
     if (query is None) == (named is None):
-        fail("give either a SELECT query or --named NAME "
+        usage("give either a SELECT query or --named NAME "
              f"(named queries: {', '.join(n for n in sql_files.query_names() if not n.startswith('evidence_'))})")
     if named is not None:
         try:

@@ -7,7 +7,7 @@ from typing import Optional
 
 import typer
 
-from changedet.cli.app import app, echo_json, fail
+from changedet.cli.app import app, echo_json, fail, usage
 
 # ---- training and the model benchmark (issue 5) ----
 
@@ -53,13 +53,13 @@ def train_cmd(
     except ValueError as e:
         fail(str(e))
     if steps is None and minutes is None and not finish_only:
-        fail("give --steps N or --minutes M (or both)")
+        usage("give --steps N or --minutes M (or both)")
     if init is not None and not init.is_file():
         fail(f"{init}: no such checkpoint to start from (--init)")
     if stage not in STAGES:
-        fail(f"--stage must be one of {', '.join(STAGES)}, got {stage!r}")
+        usage(f"--stage must be one of {', '.join(STAGES)}, got {stage!r}")
     if recipe not in RECIPES:
-        fail(f"--recipe must be one of {', '.join(RECIPES)}, got {recipe!r}")
+        usage(f"--recipe must be one of {', '.join(RECIPES)}, got {recipe!r}")
     try:
         run = RunConfig(train_frames=train_frames, threads=threads)
         rec = RECIPES[recipe]
