@@ -9,8 +9,7 @@ import time
 import types
 
 from cli_run import run
-from test_concurrency import hold
-from test_concurrency import db  # noqa: F401 (fixture)
+from test_concurrency import db, hold  # noqa: F401 (db: a fixture)
 
 FAST_S = 5.0  # the whole command, imports included; Prefect's start-up alone takes 20-80 s here
 
