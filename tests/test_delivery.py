@@ -278,7 +278,7 @@ def test_cli_conflicts_and_resolve(tmp_path, capsys):
     code, out, err = run_cli(["patches", "conflicts", "--db", db, "--json"], capsys)
     assert code == 0 and [r["patch_id"] for r in json.loads(out)] == ["P1"]
     code, out, err = run_cli(["patches", "resolve", "P1", "--db", db, "--keep", "mine"], capsys)
-    assert code != 0 and err.count("\n") == 1 and "--keep" in err
+    assert code == 2 and err.count("\n") == 1 and "--keep" in err  # a usage error
     code, out, err = run_cli(["patches", "resolve", "P2", "--db", db, "--keep", "ours"], capsys)
     assert code != 0 and "not in conflict" in err
     code, out, err = run_cli(["patches", "resolve", "P1", "--db", db, "--keep", "ours"], capsys)

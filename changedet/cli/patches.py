@@ -7,7 +7,7 @@ from typing import Optional
 
 import typer
 
-from changedet.cli.app import _table_text, app, echo_json, fail
+from changedet.cli.app import _table_text, app, echo_json, fail, usage
 
 patches_app = typer.Typer(help="Candidate map patches: list, show, approve, reject, apply, roll back; conflicts with "
                           "a map delivery and their resolution.",
@@ -215,7 +215,7 @@ def patches_resolve_cmd(patch_id: str = _PID, db: Path = _DB,
     from mapstore.store import StoreError
 
     if keep not in KEEP_CHOICES:
-        fail(f"--keep must be one of {', '.join(KEEP_CHOICES)}, got {keep!r}")
+        usage(f"--keep must be one of {', '.join(KEEP_CHOICES)}, got {keep!r}")
     with _patch_store(db, False, wait_s) as store:
         try:
             p = resolve_conflict(store, patch_id, keep)
