@@ -244,13 +244,6 @@ def write_base(store: MapStore, region: str, diff: DeliveryDiff, local: dict[str
     return v
 
 
-def delivery_hash(result: ImportResult) -> str:
-    """Content hash of a whole delivery (elements, lanes, SD roads), as `MapStore.import_result` records it."""
-    from mapstore.store import MapStore as _Store
-
-    return _Store.result_hash(result)
-
-
 def class_counts(elements: list[MapElement]) -> dict[str, int]:
     """Number of elements per class name."""
     from mapstore.elements import CLASS_NAMES
@@ -267,7 +260,6 @@ __all__ = [
     "DeliveryDiff",
     "base_rows",
     "class_counts",
-    "delivery_hash",
     "diff_delivery",
     "local_edits",
     "match_delivery",
