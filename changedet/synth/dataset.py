@@ -218,8 +218,10 @@ def procedural_worlds(cfg: DatasetConfig = DatasetConfig()) -> list[World]:
 def load_world(source: str | Path) -> World:
     """A World from anything `changedet import` reads, or osm:helsinki / osm:kotka / procedural[:k].
 
-    AV2 log folder or map archive JSON; a Lanelet2 .osm; an OpenDRIVE .xodr / .xodr.gz; a GeoJSON file (its
-    own UTM frame). Raises ValueError naming the source when it is not a map or holds no lanes to drive on.
+    AV2 log folder or map archive JSON; a Lanelet2 .osm; an OpenDRIVE .xodr / .xodr.gz; an OSM extract (.osm,
+    .osm.gz, .pbf: its lanes drawn by the OSM world generator); a GeoJSON file (its own UTM frame). Formats are
+    told apart by `mapstore.sources.detect_format`, as `changedet import` does. Raises ValueError naming the
+    source when it is not a map or holds no lanes to drive on.
     """
     text = str(source)
     if text.startswith("procedural"):
@@ -240,27 +242,20 @@ def load_world(source: str | Path) -> World:
         path = shared_data_dir() / text  # a map of the shared data, named relative to it (opendrive/krems.xodr.gz)
     if not path.exists():
         raise ValueError(f"{path}: no such map file or folder")
-    if path.is_dir() or (path.suffix == ".json" and path.name.startswith("log_map_archive_")):
-        from mapstore.importers.av2 import read_av2
+    from mapstore.sources import detect_format, read_source
 
-        res = read_av2(path)
-        name = f"av2:{path.name[:8]}" if path.is_dir() else res.source
-    elif path.suffix == ".osm":
-        from mapstore.importers.lanelet2 import read_lanelet2
+    fmt = detect_format(path)  # the one map-source reader of `changedet import` (mapstore.sources)
+    if fmt == "osm":  # a plain OSM extract: the generator draws its HD lanes (as osm:PATH does)
+        from changedet.synth.osm_world import build_osm_world
 
-        res, name = read_lanelet2(path), f"lanelet2:{path.stem}"
-    elif path.name.lower().endswith((".xodr", ".xodr.gz")):
-        from mapstore.importers.opendrive import read_opendrive
-
-        res = read_opendrive(path)
-        name = res.source
-    elif path.suffix in (".geojson", ".json"):
-        world = _geojson_world(path)
-        return world
-    else:
-        raise ValueError(
-            f"{path}: unknown map format (expected an AV2 log folder / map JSON, .osm, .xodr[.gz] or .geojson)"
-        )
+        _, w = build_osm_world(path)
+        w.name = f"osm:{path.name}"
+        return w
+    if fmt == "geojson":
+        return _geojson_world(path)
+    res = read_source(path, None, fmt)
+    name = {"av2": f"av2:{path.name[:8]}" if path.is_dir() else res.source,
+            "lanelet2": f"lanelet2:{path.stem}"}.get(fmt, res.source)
     w = World.from_import(res, name=name)
     if not w.lanes:
         raise ValueError(f"{path}: the map has no lanes to drive along")
