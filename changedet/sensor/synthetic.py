@@ -485,18 +485,18 @@ class KerbObjects:
     intensities: np.ndarray
 
 
-def _kerb_samples(items, rng: np.random.Generator, per_100m: float, sensor: np.ndarray
+def _kerb_samples(items, rng: np.random.Generator, per_100m: float, sensor: np.ndarray, count: int | None = None
                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Points drawn along every boundary, `per_100m` per 100 m (a Poisson process): (K, 2) positions,
-    (K, 2) unit directions, (K, 2) unit normals toward the sensor's side (the road)."""
+    """Points drawn along every boundary, `per_100m` per 100 m (a Poisson process) or exactly `count` of them:
+    (K, 2) positions, (K, 2) unit directions, (K, 2) unit normals toward the sensor's side (the road)."""
     segs = [np.stack([p[:-1], p[1:]], axis=1) for cls, p, _ in items if cls == BOUNDARY]
-    if not segs or per_100m <= 0:
+    if not segs or (per_100m <= 0 and not count):
         z = np.zeros((0, 2))
         return z, z, z
     seg = np.concatenate(segs)  # (S, 2, 2)
     d = seg[:, 1] - seg[:, 0]
     ln = np.hypot(d[:, 0], d[:, 1])
-    n = int(rng.poisson(per_100m * ln.sum() / 100.0))
+    n = int(rng.poisson(per_100m * ln.sum() / 100.0)) if count is None else count
     if n == 0 or ln.sum() <= 0:
         z = np.zeros((0, 2))
         return z, z, z
@@ -529,10 +529,9 @@ def kerb_objects(items, rng: np.random.Generator, cfg: SensorConfig, grid: BEVGr
         out_i.append(np.full(len(c), cfg.vehicle_intensity))
     n_ped = int(rng.poisson(cfg.pedestrians_mean))
     if n_ped:
-        pos, _, nrm = _kerb_samples(items, rng, 1e4, sensor)  # dense draw, then keep n_ped of them
-        if len(pos):
-            k = rng.choice(len(pos), size=min(n_ped, len(pos)), replace=False)
-            c = pos[k] - nrm[k] * rng.uniform(0.5, cfg.curb_band_m, (len(k), 1))
+        pos, _, nrm = _kerb_samples(items, rng, 0.0, sensor, count=n_ped)
+        if len(pos):  # on the sidewalk band, half a metre to its far edge behind the kerb
+            c = pos - nrm * rng.uniform(cfg.pedestrian_size_m, cfg.curb_band_m, (len(pos), 1))
             out_b.append(np.column_stack([c, np.zeros(len(c)), np.full((len(c), 2), cfg.pedestrian_size_m)]))
             out_h.append(np.full(len(c), cfg.pedestrian_height_m))
             out_i.append(np.full(len(c), cfg.vehicle_intensity))
