@@ -166,10 +166,13 @@ def discover_logs(store, logs_root: str | Path) -> Discovery:
     pending, quarantine, failed, retried, prints = [], [], [], [], {}
     n_known = 0
     for p in folders:
-        fp = log_fingerprint(p)
-        if p.name in known:
-            status, old_fp = known[p.name]
-            if not (status == QUARANTINED and old_fp is not None and old_fp != fp):
+        status, old_fp = known.get(p.name, (None, None))
+        if status is not None and (status != QUARANTINED or old_fp is None):
+            n_known += 1  # ingested, or quarantined with no fingerprint to compare (retried by hand only)
+            continue
+        fp = log_fingerprint(p)  # stat only: new logs and fingerprinted quarantined ones
+        if status is not None:
+            if fp == old_fp:
                 n_known += 1
                 continue
             retried.append(p.name)  # its files changed since it was quarantined: judge it again
