@@ -13,6 +13,7 @@ from changedet.cli.app import _floats4, _table_text, app, echo_json, fail, usage
 
 IMPORT_FORMATS = ("av2", "lanelet2", "geojson", "osm", "opendrive")
 NEW_REGION_FRAMES = ("utm", "tmerc")  # --crs choices for a GeoJSON import into a new region
+EXPORT_FORMATS = ("geojson", "lanelet2")
 
 
 
@@ -159,16 +160,19 @@ def _import_summary(rep, source: str) -> str:
 
 
 @app.command("export")
-def export_cmd(out: Path = typer.Argument(..., help="Output GeoJSON file."),
+def export_cmd(out: Path = typer.Argument(..., help="Output file: GeoJSON, or .osm with --format lanelet2."),
                db: Path = typer.Option(..., "--db", help="DuckDB store file."),
                region: str = typer.Option(..., "--region", help="Region to export."),
                version: Optional[int] = typer.Option(None, "--version", help="Map version (default: current)."),
+               fmt: str = typer.Option("geojson", "--format", help="geojson or lanelet2 (OSM XML through the "
+                                       "lanelet2 package; the whole region)."),
                bbox: Optional[str] = typer.Option(None, "--bbox", help="XMIN,YMIN,XMAX,YMAX in region metres."),
                wgs84_bbox: Optional[str] = typer.Option(None, "--wgs84-bbox", help="LON_MIN,LAT_MIN,LON_MAX,LAT_MAX."),
                tiles: Optional[str] = typer.Option(None, "--tiles", help="Comma-separated tile ids."),
                wait_s: float = typer.Option(10.0, "--wait", help="Seconds to wait while a flow holds the store."),
                as_json: bool = typer.Option(False, "--json", help="Machine-readable output.")) -> None:
-    """Export a region's map (RFC 7946 GeoJSON, WGS84) at a version, optionally for a bbox or tiles.
+    """Export a region's map (RFC 7946 GeoJSON, WGS84) at a version, optionally for a bbox or tiles; or, with
+    --format lanelet2, the whole region as a Lanelet2 map (lanelets from its lanes, mapstore.lanelet2_export).
 
     The output folder must exist; an export that writes no feature warns on stderr."""
     from changedet.cli.app import check_bbox, check_out_folder, check_wgs84_bbox, warn
@@ -176,6 +180,13 @@ def export_cmd(out: Path = typer.Argument(..., help="Output GeoJSON file."),
     from mapstore.geojson_io import export_geojson
     from mapstore.store import MapStore, StoreError
 
+    if fmt not in EXPORT_FORMATS:
+        usage(f"--format must be one of {', '.join(EXPORT_FORMATS)}, got {fmt!r}")
+    if fmt == "lanelet2":
+        given = [f for f, v in (("--bbox", bbox), ("--wgs84-bbox", wgs84_bbox), ("--tiles", tiles)) if v is not None]
+        if given:
+            usage(f"{given[0]} is not supported with --format lanelet2 (a Lanelet2 map is written whole)")
+        return _export_lanelet2(out, db, region, version, wait_s, as_json)
     box = check_bbox(_floats4(bbox, "--bbox"), "--bbox")
     wbox = check_wgs84_bbox(_floats4(wgs84_bbox, "--wgs84-bbox"), "--wgs84-bbox")
     try:
@@ -203,6 +214,35 @@ def export_cmd(out: Path = typer.Argument(..., help="Output GeoJSON file."),
         typer.echo(f"wrote {n} features of {region} version {v} to {out}")
 
 
+
+
+def _export_lanelet2(out: Path, db: Path, region: str, version: Optional[int], wait_s: float, as_json: bool) -> None:
+    """`export --format lanelet2`: the region at a version through mapstore.lanelet2_export."""
+    import dataclasses
+
+    from changedet.cli.app import check_out_folder
+    from mapstore.store import MapStore, StoreError
+
+    if out.suffix.lower() != ".osm":
+        usage(f"a Lanelet2 export is an OSM XML file: name it *.osm, got {out}")
+    check_out_folder(out)
+    try:
+        from mapstore.lanelet2_export import Lanelet2ExportError, export_lanelet2
+    except ModuleNotFoundError as e:
+        fail(f"--format lanelet2 needs the lanelet2 package ({e}): pip install lanelet2")
+    try:
+        with MapStore.open(db, read_only=True, wait_s=wait_s) as store:
+            current = store.current_version(store.get_region(region).name)
+            if version is not None and not 1 <= version <= current:
+                fail(f"region {region} of {db} has no map version {version} (versions 1..{current})")
+            rep = export_lanelet2(store, region, out, version=version)
+    except (StoreError, Lanelet2ExportError) as e:
+        fail(f"{out}: {e}")
+    if as_json:
+        echo_json(dataclasses.asdict(rep))
+    else:
+        typer.echo(f"wrote {rep.lanelets} lanelets and {rep.crosswalks} crosswalks of {region} version {rep.version} "
+                   f"to {out} ({rep.kept_ids} ids kept, {rep.new_ids} new; projector {rep.projector})")
 
 
 # ---- tiles, read-only SQL, patches (issue 6: patches / vetting / versions / views) ----

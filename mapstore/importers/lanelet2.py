@@ -15,6 +15,9 @@ What becomes what (Lanelet2 line types, MapTR classes):
       2. every other lanelet whose left AND right bounds are both ``zebra_marking`` ways: the polygon
          between the two (a zebra crossing drawn as its two edges gives one crossing, not two);
       3. a ``zebra_marking`` way used by neither rule that is a closed ring: that ring;
+    a crossing from rule 1 or 2 keeps its bound ways and which ring points were its right bound (attrs
+    ``left_way``, ``right_way``, ``right_bound``), so that
+    `mapstore.lanelet2_export` can write it back as the same lanelet;
     a polygon from rule 2 or 3 overlapping an earlier one by more than ``Lanelet2Config.duplicate_overlap``
     of the smaller area is the same crossing drawn twice and is dropped; an open zebra way left over
     cannot be given an area and is skipped (counted);
@@ -23,8 +26,11 @@ What becomes what (Lanelet2 line types, MapTR classes):
 Lanes: every lanelet of a vehicle subtype (``road``, ``highway``): centreline = mean of the left and right
 bounds, the left bound first oriented along the right (OSM stores ways in either direction; the right bound's
 order is the direction of travel), width = their mean separation; successors = lanelets whose start nodes are
-this lanelet's end nodes. Malformed input raises ImportFormatError naming the file and the place (the XML line
-for a parse error, the way / node / relation id otherwise).
+this lanelet's end nodes. A lane keeps the lanelet's tags (attrs ``tags``) and, per side, its bound way
+(attrs ``bounds``: way id, tags, node ids and coordinates in the way's order), so `mapstore.lanelet2_export` can
+write the lanelet back with its ids, shared nodes and virtual bounds (which are not map elements). Malformed
+input raises ImportFormatError naming the file and the place (the XML line for a parse error, the way / node /
+relation id otherwise).
 """
 
 from __future__ import annotations
@@ -58,6 +64,9 @@ class Lanelet2Config:
     # A second drawing of the same crossing overlaps the first almost entirely; distinct neighbouring
     # crossings touch along an edge (overlap ~0). Half the smaller area separates the two cases.
     duplicate_overlap: float = 0.5
+    # Decimals of the bound coordinates a lane keeps (attrs["bounds"]): 1 nm. Touching lanelets (a lane beside a
+    # crossing lane) overlap or not by fractions of a millimetre, so the export needs their points as read.
+    bound_decimals: int = 9
 
 
 @dataclass
@@ -152,6 +161,24 @@ def _between(path: Path, left: np.ndarray, right: np.ndarray, where: str) -> Pol
     return orient(poly, sign=1.0)
 
 
+def _ring_indices(poly: Polygon, right: np.ndarray) -> list[int]:
+    """Indices into `poly`'s exterior ring (without its closing point) of the right bound (R, 2), in its order:
+    `_between` starts the ring at the right bound's first point, running along it or (re-oriented) against it."""
+    ring = np.asarray(poly.exterior.coords)[:-1]  # (n, 2)
+    n, r = len(ring), len(right)
+    forward = bool(np.array_equal(ring[1], right[1]))
+    return list(range(r)) if forward else [0] + [n - k for k in range(1, r)]
+
+
+def _bound(raw: _Raw, wid: str, xy: np.ndarray, index: dict[str, int], cfg: Lanelet2Config) -> dict:
+    """What a lanelet's bound way is, for writing the lanelet back (`mapstore.lanelet2_export`): its way id,
+    tags, node ids and node coordinates (region metres, in the way's own order)."""
+    refs, tags = raw.ways[wid]
+    pts = np.round(xy[[index[r] for r in refs]], cfg.bound_decimals)  # (n, 2)
+    return {"way": wid, "type": tags.get("type", ""), "subtype": tags.get("subtype", ""),
+            "tags": dict(tags), "nodes": list(refs), "xy": pts.tolist()}
+
+
 def read_lanelet2_with_summary(
     path: str | Path, region_name: str = "lanelet2", config: Lanelet2Config | None = None
 ) -> tuple[ImportResult, dict[str, int]]:
@@ -231,6 +258,7 @@ def read_lanelet2_with_summary(
                 continue
             rule = "crosswalk lanelet" if is_crosswalk else "zebra pair"
             poly = _between(path, *bounds[rid], where=f"lanelet relation {rid}")
+            right_bound = _ring_indices(poly, bounds[rid][1])
             add_crossing(
                 f"{pre}:ll{rid}",
                 poly,
@@ -241,6 +269,9 @@ def read_lanelet2_with_summary(
                     "rule": rule,
                     "left_type": left_t,
                     "right_type": right_t,
+                    "right_bound": right_bound,
+                    "left_way": members["left"],
+                    "right_way": members["right"],
                 },
                 dedupe=not is_crosswalk,
             )
@@ -283,6 +314,8 @@ def read_lanelet2_with_summary(
             "subtype": tags.get("subtype", ""),
             "one_way": tags.get("one_way", ""),
             "location": tags.get("location", ""),
+            "tags": dict(tags),
+            "bounds": {side: _bound(raw, members[side], xy, index, cfg) for side in ("left", "right")},
         }
         lanes.append(Lane(id=f"{pre}:ll{rid}", centerline=LineString(center), width=width, attrs=attrs))
     for lane in lanes:

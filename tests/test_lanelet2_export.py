@@ -1,0 +1,177 @@
+"""Lanelet2 export (mapstore.lanelet2_export, `changedet export --format lanelet2`): read back with lanelet2 itself.
+
+Round trip of ../shared/data/lanelet2/mapping_example.osm (import, export, `lanelet2.io.load`): every lanelet loads,
+the routing graph has the original's lanelets and edges, bounds agree within 1 cm, ids are kept; a patched map keeps
+the ids of what did not change; AV2 and OpenDRIVE regions load and build a routing graph; a region without lanes is
+refused in one line."""
+
+from __future__ import annotations
+
+from collections import Counter
+from pathlib import Path
+
+import numpy as np
+import pytest
+from cli_run import run_cli
+from shapely.geometry import LineString
+
+lanelet2 = pytest.importorskip("lanelet2", reason="the lanelet2 package is not installed")
+
+from mapstore.crs import utm_region_at
+from mapstore.elements import DIVIDER, SDRoad
+from mapstore.importers import ImportResult
+from mapstore.importers.lanelet2 import read_lanelet2
+from mapstore.lanelet2_export import export_lanelet2, region_projector
+from mapstore.store import MapStore
+from mapstore.versioning import Op, apply_ops
+
+BOUND_TOL_M = 0.01  # the issue's target: bounds within 1 cm
+REGION = "karlsruhe"
+
+
+def routing(lmap) -> tuple[int, Counter, list[str]]:
+    """(passable lanelets, lanelet-to-lanelet edges by relation, checkValidity()) of the German vehicle graph."""
+    rules = lanelet2.traffic_rules.create(lanelet2.traffic_rules.Locations.Germany,
+                                          lanelet2.traffic_rules.Participants.Vehicle)
+    g = lanelet2.routing.RoutingGraph(lmap, rules)
+    sub = g.passableLaneletSubmap()
+    edges: Counter = Counter()
+    for ll in sub.laneletLayer:
+        edges["successor"] += len(g.following(ll, False))
+        edges["left"] += g.left(ll) is not None
+        edges["right"] += g.right(ll) is not None
+        edges["adjacent_left"] += g.adjacentLeft(ll) is not None
+        edges["adjacent_right"] += g.adjacentRight(ll) is not None
+        edges["conflicting"] += sum(type(x).__name__ == "ConstLanelet" for x in g.conflicting(ll))
+    return len(sub.laneletLayer), edges, list(g.checkValidity())
+
+
+def tag(prim, key: str) -> str | None:
+    return prim.attributes[key] if key in prim.attributes else None  # noqa: SIM401 (AttributeMap has no get)
+
+
+def xy(ls) -> np.ndarray:
+    return np.array([(p.x, p.y) for p in ls])  # (N, 2)
+
+
+def load(path: Path, proj):
+    lmap, errors = lanelet2.io.loadRobust(str(path), proj)
+    assert errors == [], errors[:3]
+    return lmap
+
+
+@pytest.fixture(scope="module")
+def karlsruhe(lanelet2_osm: Path, tmp_path_factory):
+    """A store with mapping_example.osm imported as region karlsruhe, the original loaded with the same projector."""
+    db = tmp_path_factory.mktemp("l2x") / "m.duckdb"
+    with MapStore.open(db) as store:
+        store.import_result(read_lanelet2(lanelet2_osm, REGION))
+        proj, _ = region_projector(store.get_region(REGION))
+    return db, lanelet2.io.load(str(lanelet2_osm), proj), proj
+
+
+def test_round_trip_mapping_example(karlsruhe, tmp_path, capsys):
+    db, original, proj = karlsruhe
+    out = tmp_path / "karlsruhe.osm"
+    code, stdout, err = run_cli(["export", "--format", "lanelet2", "--db", db, "--region", REGION, out], capsys)
+    assert code == 0, err
+    assert "wrote 345 lanelets and 8 crosswalks" in stdout
+    back = load(out, proj)
+
+    # Every lanelet the store holds loads: the 345 vehicle lanelets and 8 crosswalks, under their own ids.
+    kept = {ll.id for ll in original.laneletLayer if ll.attributes["subtype"] in ("road", "highway", "crosswalk")}
+    assert {ll.id for ll in back.laneletLayer} == kept
+    # The routing graph: the same lanelets and edges, and valid.
+    n0, e0, _ = routing(original)
+    n1, e1, bad = routing(back)
+    assert (n1, e1) == (n0, e0), (n0, e0, n1, e1)
+    assert bad == []
+    # Bounds within 1 cm, same way ids, same line types.
+    for ll in back.laneletLayer:
+        ref = original.laneletLayer[ll.id]
+        for mine, theirs in ((ll.leftBound, ref.leftBound), (ll.rightBound, ref.rightBound)):
+            assert mine.id == theirs.id
+            assert xy(mine).shape == xy(theirs).shape
+            assert np.abs(xy(mine) - xy(theirs)).max() < BOUND_TOL_M
+            assert [tag(mine, k) for k in ("type", "subtype")] == [tag(theirs, k) for k in ("type", "subtype")]
+
+
+def test_patched_map_keeps_unchanged_ids(karlsruhe, tmp_path):
+    """Retire one bound divider, move another, add a new line along the retired one: the retired way is gone (its
+    lanelets get the new line under a new id), the moved one keeps its id, everything else keeps its id."""
+    db, original, proj = karlsruhe
+    work = tmp_path / "patched.duckdb"
+    work.write_bytes(Path(db).read_bytes())
+    with MapStore.open(work) as store:
+        lanes = store.lanes(REGION)
+        live = {e.id: e for e in store.elements(REGION)}
+        bound_ways = [f"{ln.id.rsplit(':ll', 1)[0]}:w{ln.attrs['bounds'][s]['way']}" for ln in lanes
+                      for s in ("left", "right")]
+        dividers = sorted({w for w in bound_ways if w in live and live[w].cls == DIVIDER})
+        gone, moved = live[dividers[0]], live[dividers[1]]
+        new_geom = LineString(np.asarray(gone.geom.coords) + [0.05, 0.0])
+        ops = [Op("retire", gone.id, gone.cls, old_geom=gone.geom, base_hash=store.element_hash(gone)),
+               Op("replace", moved.id, moved.cls, geom=LineString(np.asarray(moved.geom.coords) + [0.0, 0.2]),
+                  old_geom=moved.geom, base_hash=store.element_hash(moved)),
+               Op("add", "patch:new-divider", DIVIDER, geom=new_geom, attrs={"dashed": True, "solid": False})]
+        v = apply_ops(store, REGION, ops, note="test patch")
+        rep = export_lanelet2(store, REGION, tmp_path / "patched.osm", version=v)
+    back = load(tmp_path / "patched.osm", proj)
+    n, _, bad = routing(back)
+    assert n == routing(original)[0] and bad == []
+    ls_ids = {ls.id for ls in back.lineStringLayer}
+    assert int(gone.attrs["way"]) not in ls_ids  # retired: gone
+    assert int(moved.attrs["way"]) in ls_ids  # replaced: the same element, new geometry
+    assert np.abs(xy(back.lineStringLayer[int(moved.attrs["way"])])[:, 1]
+                  - xy(original.lineStringLayer[int(moved.attrs["way"])])[:, 1] - 0.2).max() < BOUND_TOL_M
+    assert rep.new_ids == 1  # the added line, which now bounds the retired divider's lanelets
+    replaced = [ls for ls in back.lineStringLayer if "replaces" in ls.attributes]
+    assert len(replaced) == 1 and replaced[0].attributes["subtype"] == "dashed"
+    assert rep.kept_ids == len(ls_ids) + len(back.laneletLayer) - 1  # every lanelet and line but the new one
+
+
+@pytest.mark.parametrize("fmt,source,region", [
+    ("av2", "av2/7fab2350-7eaf-3b7e-a39d-6937a4c1bede", "av2_pit"),
+    ("opendrive", "opendrive/bautzen.xodr.gz", "bautzen"),
+])
+def test_av2_and_opendrive_regions_load_and_route(data_dir, tmp_path, capsys, fmt, source, region):
+    path = data_dir / source
+    if not path.exists():
+        pytest.skip(f"{path} not found")
+    db, out = tmp_path / "m.duckdb", tmp_path / f"{region}.osm"
+    assert run_cli(["import", fmt, path, "--db", db, "--region", region], capsys)[0] == 0
+    code, _, err = run_cli(["export", "--format", "lanelet2", "--db", db, "--region", region, out], capsys)
+    assert code == 0, err
+    with MapStore.open(db, read_only=True) as store:
+        proj, _ = region_projector(store.get_region(region))
+        n_lanes = len(store.lanes(region))
+    n, edges, bad = routing(load(out, proj))
+    assert n == n_lanes and bad == []
+    assert edges["successor"] > 0.5 * n  # successors share their end points
+
+
+def test_region_without_lanes_is_refused(tmp_path, capsys):
+    """An OSM-only region (SD roads, no lanes) cannot become lanelets: one line saying what is missing."""
+    db = tmp_path / "m.duckdb"
+    region = utm_region_at("osm_only", 14.4, 51.18)
+    with MapStore.open(db) as store:
+        store.import_result(ImportResult(region=region, elements=[], source="osm:test",
+                                         sd_roads=[SDRoad(id="r1", geom=LineString([(0, 0), (50, 0)]), lanes=2)]))
+    out = tmp_path / "x.osm"
+    code, _, err = run_cli(["export", "--format", "lanelet2", "--db", db, "--region", "osm_only", out], capsys)
+    assert code == 1 and not out.exists()
+    line = err.strip()
+    assert "\n" not in line and "no lanes" in line and "1 SD roads" in line and str(out) in line, line
+
+
+def test_lanelet2_export_usage_errors(karlsruhe, tmp_path, capsys):
+    db = karlsruhe[0]
+    code, _, err = run_cli(["export", "--format", "lanelet2", "--db", db, "--region", REGION, tmp_path / "x.json"],
+                           capsys)
+    assert code == 2 and ".osm" in err
+    code, _, err = run_cli(["export", "--format", "lanelet2", "--db", db, "--region", REGION, "--bbox", "0,0,1,1",
+                            tmp_path / "x.osm"], capsys)
+    assert code == 2 and "--bbox" in err
+    code, _, err = run_cli(["export", "--format", "shapefile", "--db", db, "--region", REGION, tmp_path / "x.osm"],
+                           capsys)
+    assert code == 2 and "--format" in err
