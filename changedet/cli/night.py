@@ -319,7 +319,7 @@ def demo_cmd(out: Optional[Path] = typer.Option(None, "--out", help="Demo folder
         from changedet.bench.demo import run_bootstrap_demo
 
         if frames == "oracle":
-            fail("--bootstrap maps the region from PGMapNet's vectors: it needs --frames model")
+            usage("--bootstrap maps the region from PGMapNet's vectors: it needs --frames model")
         try:
             res = run_bootstrap_demo(run_nightly, out=out, model=None if model is None else f"pgmapnet:{model}",
                                      console=Console(stderr=as_json))
