@@ -158,3 +158,6 @@ def test_an_older_schema_is_a_note_not_a_problem(monkeypatch, capsys, tmp_path):
     code, out, _ = run(monkeypatch, capsys, "init", "--db", old)
     assert code == 0 and f"schema version {sql_files.latest_version()}" in out
     assert check_store(old).ok
+    con = duckdb.connect(str(old), read_only=True)  # migration 006 added the log fingerprint
+    assert "fingerprint" in [r[0] for r in con.execute("DESCRIBE logs").fetchall()]
+    con.close()

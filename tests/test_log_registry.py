@@ -136,16 +136,12 @@ def test_logs_retry_refuses_unknown_and_ingested_logs(monkeypatch, capsys, night
     assert checksum(db) == before
 
 
-def test_a_store_from_before_the_fingerprint_migrates_and_keeps_its_quarantine(tmp_path, night_db):
-    """Schema 5 had no fingerprint column: migrating adds it (NULL), such a quarantine is retried by hand only."""
+def test_a_quarantine_from_before_the_fingerprint_is_retried_by_hand_only(tmp_path, night_db):
+    """Rows from before migration 006 have no fingerprint (the migration itself: tests/test_damaged_store.py,
+    test_an_older_schema_is_a_note_not_a_problem): the next run cannot tell whether the files changed."""
     db, logs, whole = night_db
-    with MapStore.open(db) as store:  # make it a schema-5 store again
+    with MapStore.open(db) as store:
         store.con.execute("UPDATE logs SET fingerprint = NULL")
-        store.con.execute("ALTER TABLE logs DROP COLUMN fingerprint")
-        store.con.execute("DELETE FROM schema_migrations WHERE version >= 6")  # later ones re-run on the open
-        assert store.schema_version() == 5
-    with MapStore.open(db) as store:  # writable open: migration 006 runs
-        assert store.schema_version() >= 6
     assert _registry(db)["drive-cut"][0] == "quarantined"
     (logs / "drive-cut" / SENSOR_FILE).write_bytes(whole)
     crash_worker.run_night(db, logs)
