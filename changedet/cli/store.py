@@ -1,4 +1,4 @@
-"""`changedet init / import / export / tiles / sql / store`: the map store and its tiles."""
+"""`changedet init / import / export / changelog / tiles / sql / store`: the map store and its tiles."""
 
 from __future__ import annotations
 
@@ -243,6 +243,41 @@ def _export_lanelet2(out: Path, db: Path, region: str, version: Optional[int], w
     else:
         typer.echo(f"wrote {rep.lanelets} lanelets and {rep.crosswalks} crosswalks of {region} version {rep.version} "
                    f"to {out} ({rep.kept_ids} ids kept, {rep.new_ids} new; projector {rep.projector})")
+
+
+@app.command("changelog")
+def changelog_cmd(out: Path = typer.Argument(..., help="Output file: .geojson (RFC 7946) or .parquet (GeoParquet)."),
+                  db: Path = typer.Option(..., "--db", help="DuckDB store file."),
+                  region: str = typer.Option(..., "--region", help="Region."),
+                  v_from: int = typer.Option(..., "--from", help="The version the changelog starts from."),
+                  v_to: Optional[int] = typer.Option(None, "--to", help="The version it ends at (default: current)."),
+                  wait_s: float = typer.Option(10.0, "--wait", help="Seconds to wait while a flow holds the store."),
+                  as_json: bool = typer.Option(False, "--json", help="Machine-readable output.")) -> None:
+    """Added, retired and modified elements between two map versions, with stable ids and, where a patch made the
+    change, the patch and its evidence (traversals, confidence); the view element_changes shows the same."""
+    from changedet.cli.app import check_out_folder, warn
+    from mapstore.changelog import GEOJSON_SUFFIXES, PARQUET_SUFFIXES, ChangelogError, write_changelog
+    from mapstore.store import MapStore, StoreError
+
+    if out.suffix.lower() not in GEOJSON_SUFFIXES + PARQUET_SUFFIXES:
+        usage(f"a changelog is GeoJSON ({', '.join(GEOJSON_SUFFIXES)}) or GeoParquet ({', '.join(PARQUET_SUFFIXES)}): "
+              f"got {out}")
+    check_out_folder(out)
+    try:
+        with MapStore.open(db, read_only=True, wait_s=wait_s) as store:
+            to = store.current_version(store.get_region(region).name) if v_to is None else v_to
+            rep = write_changelog(store, region, v_from, to, out)
+    except (ChangelogError, StoreError) as e:
+        fail(str(e))
+    n = sum(rep["counts"].values())
+    if n == 0:
+        warn(f"wrote 0 changes of {region} from version {v_from} to {to} to {out}: the map is the same at both")
+    if as_json:
+        echo_json(rep)
+    else:
+        c = rep["counts"]
+        typer.echo(f"wrote {n} changes of {region} from version {v_from} to {to} to {out}: {c['added']} added, "
+                   f"{c['retired']} retired, {c['modified']} modified")
 
 
 # ---- tiles, read-only SQL, patches (issue 6: patches / vetting / versions / views) ----
