@@ -6,7 +6,7 @@ What becomes what:
         id and tags, and per side its bound way with the way's id, tags and node ids (so neighbours share a
         bound and successors share their end nodes, as in the source). A bound way that is a map element takes
         the element's geometry and tags at the version (a replaced element keeps its id: it is the same element
-        with new geometry). A bound element retired at the version is gone: the lanelet gets the new element
+        with new geometry; its ends within `end_snap_m` of the way's end nodes stay on them, so joints hold). A bound element retired at the version is gone: the lanelet gets the new element
         that lies along it (a new id, clipped to the lanelet and ended at its nodes) or, when there is none, a
         `virtual` bound with a new id. Bounds that are no map element (virtual lines, zebra markings, ...) keep
         their ids as they were read;
@@ -64,6 +64,8 @@ class Lanelet2ExportConfig:
     mark_match_m: float = 0.5  # an offset bound takes the type of a line whose mean distance to it is below this
     mark_cover: float = 0.5  # ... and that lies within mark_match_m of at least this share of the bound's points
     replacement_match_m: float = 1.0  # a new element this close (mean distance) to a retired bound replaces it
+    end_snap_m: float = 1.0  # a re-drawn bound's ends this near its way's end nodes stay on them (= snap_tol_m of
+    #                          changedet.patches.build: patch lines end on prior end points within 1 m)
     default_lane_width_m: float = 3.5  # a lane stored without a width (a common urban lane width)
     lane_tags: tuple[tuple[str, str], ...] = (("subtype", "road"), ("location", "urban"), ("one_way", "yes"))
     crosswalk_tags: tuple[tuple[str, str], ...] = (("subtype", "crosswalk"), ("one_way", "no"),
@@ -86,6 +88,7 @@ class Lanelet2Export:
     new_ids: int = 0
     projector: str = ""
     notes: list[str] = field(default_factory=list)
+    lanelet_of: dict[str, int] = field(default_factory=dict, repr=False)  # lane id -> its lanelet's id
 
 
 def region_projector(region: Region, fallback_lonlat: tuple[float, float] | None = None):
@@ -359,7 +362,12 @@ def build_lanelet2_map(region: Region, version: int, elements: list[MapElement],
         el = live.get(key)
         if el is not None:
             used_elements.add(el.id)
-            g = np.asarray(el.geom.coords)[:, :2]
+            g = np.asarray(el.geom.coords)[:, :2].copy()
+            if _orient_like(g, xy):  # a re-drawn line may run the other way: keep the way's direction
+                g = g[::-1].copy()
+            for end in (0, -1):  # a moved line's ends near the way's end nodes stay on them: the joints hold
+                if np.linalg.norm(g[end] - xy[end]) < cfg.end_snap_m:
+                    g[end] = xy[end]
             ids = nodes if len(g) == len(nodes) else [nodes[0]] + [None] * (len(g) - 2) + [nodes[-1]]
             return b.line(key, _int_id(wid), b.points(g, ids), line_tags(el), g)
         # Retired at this version: the way is gone. A new line along it takes its place, between its end nodes.
@@ -435,6 +443,7 @@ def build_lanelet2_map(region: Region, version: int, elements: list[MapElement],
     for el in (e for e in elements if e.cls in (DIVIDER, BOUNDARY) and e.id not in used_elements):
         want = _int_id(el.attrs.get("way")) if el.attrs.get("source") == LANELET2_SOURCE else None
         lmap.add(b.line(el.id, want, b.points(np.asarray(el.geom.coords)[:, :2]), line_tags(el)))
+    summary.lanelet_of = {k: ll.id for k, ll in lanelet_of.items()}
     summary.linestrings = len(lmap.lineStringLayer)
     summary.points = len(lmap.pointLayer)
     summary.kept_ids, summary.new_ids = b.kept, b.new

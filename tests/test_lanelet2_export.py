@@ -108,7 +108,8 @@ def test_patched_map_keeps_unchanged_ids(karlsruhe, tmp_path):
         bound_ways = [f"{ln.id.rsplit(':ll', 1)[0]}:w{ln.attrs['bounds'][s]['way']}" for ln in lanes
                       for s in ("left", "right")]
         dividers = sorted({w for w in bound_ways if w in live and live[w].cls == DIVIDER})
-        gone, moved = live[dividers[0]], live[dividers[1]]
+        gone = live[dividers[0]]
+        moved = next(live[w] for w in dividers[1:] if len(live[w].geom.coords) >= 3)
         new_geom = LineString(np.asarray(gone.geom.coords) + [0.05, 0.0])
         ops = [Op("retire", gone.id, gone.cls, old_geom=gone.geom, base_hash=store.element_hash(gone)),
                Op("replace", moved.id, moved.cls, geom=LineString(np.asarray(moved.geom.coords) + [0.0, 0.2]),
@@ -117,13 +118,15 @@ def test_patched_map_keeps_unchanged_ids(karlsruhe, tmp_path):
         v = apply_ops(store, REGION, ops, note="test patch")
         rep = export_lanelet2(store, REGION, tmp_path / "patched.osm", version=v)
     back = load(tmp_path / "patched.osm", proj)
-    n, _, bad = routing(back)
-    assert n == routing(original)[0] and bad == []
+    n, edges, bad = routing(back)
+    n0, edges0, _ = routing(original)
+    assert n == n0 and bad == [] and edges["successor"] == edges0["successor"]  # the joints hold
     ls_ids = {ls.id for ls in back.lineStringLayer}
     assert int(gone.attrs["way"]) not in ls_ids  # retired: gone
     assert int(moved.attrs["way"]) in ls_ids  # replaced: the same element, new geometry
-    assert np.abs(xy(back.lineStringLayer[int(moved.attrs["way"])])[:, 1]
-                  - xy(original.lineStringLayer[int(moved.attrs["way"])])[:, 1] - 0.2).max() < BOUND_TOL_M
+    now, before = xy(back.lineStringLayer[int(moved.attrs["way"])]), xy(original.lineStringLayer[int(moved.attrs["way"])])
+    assert np.abs(now[1:-1, 1] - before[1:-1, 1] - 0.2).max() < BOUND_TOL_M  # moved 0.2 m
+    assert np.abs(now[[0, -1]] - before[[0, -1]]).max() < BOUND_TOL_M  # its ends stay on the lanelets' joints
     assert rep.new_ids == 1  # the added line, which now bounds the retired divider's lanelets
     replaced = [ls for ls in back.lineStringLayer if "replaces" in ls.attributes]
     assert len(replaced) == 1 and replaced[0].attributes["subtype"] == "dashed"

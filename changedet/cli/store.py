@@ -239,7 +239,7 @@ def _export_lanelet2(out: Path, db: Path, region: str, version: Optional[int], w
     except (StoreError, Lanelet2ExportError) as e:
         fail(f"{out}: {e}")
     if as_json:
-        echo_json(dataclasses.asdict(rep))
+        echo_json({k: v for k, v in dataclasses.asdict(rep).items() if k != "lanelet_of"})
     else:
         typer.echo(f"wrote {rep.lanelets} lanelets and {rep.crosswalks} crosswalks of {region} version {rep.version} "
                    f"to {out} ({rep.kept_ids} ids kept, {rep.new_ids} new; projector {rep.projector})")
