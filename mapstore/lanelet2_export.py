@@ -56,8 +56,9 @@ class Lanelet2ExportError(ValueError):
 class Lanelet2ExportConfig:
     """Tolerances and defaults of the export."""
 
-    # New ids live in [new_id_base, new_id_base + new_id_span): far above the OSM ids of real Lanelet2 maps
-    # (mapping_example.osm < 10^5; openstreetmap.org < 2 * 10^10), below 2^63.
+    # New ids live in [new_id_base, new_id_base + new_id_span), fresh points above it: above openstreetmap.org's
+    # ids (< 2 * 10^10), below 2^63. Lanelet2 maps may use any int64 (mapping_example.osm's reach 9.2 * 10^18), so
+    # the source ids an export keeps are reserved first and a new id never takes one.
     new_id_base: int = 10**12
     new_id_span: int = 1 << 39
     same_point_m: float = 1e-3  # points closer than this are one node (stored coordinates keep 0.1 mm)
@@ -96,8 +97,9 @@ def region_projector(region: Region, fallback_lonlat: tuple[float, float] | None
     frames (a UTM region without offset: plain UTM, origin `fallback_lonlat` for the zone), local Cartesian at
     the origin of a transverse Mercator frame."""
     if region.kind == "tmerc":
-        d = region.base_crs.to_dict()
-        lat, lon = float(d.get("lat_0", 0.0)), float(d.get("lon_0", 0.0))
+        op = region.base_crs.coordinate_operation
+        params = {q.name: float(q.value) for q in (op.params if op is not None else [])}
+        lat, lon = params.get("Latitude of natural origin", 0.0), params.get("Longitude of natural origin", 0.0)
         return LocalCartesianProjector(Origin(lat, lon)), f"LocalCartesian origin lat {lat:.9f} lon {lon:.9f}"
     if region.offset_x == 0.0 and region.offset_y == 0.0:
         lon, lat = fallback_lonlat if fallback_lonlat is not None else region.wgs84_origin()
@@ -168,6 +170,7 @@ class _Builder:
     def __init__(self, region: Region, proj, cfg: Lanelet2ExportConfig):
         self.region, self.proj, self.cfg = region, proj, cfg
         self.used: dict[str, set[int]] = {"point": set(), "line": set(), "lanelet": set()}  # ids per OSM kind
+        self.reserved: dict[str, set[int]] = {k: set() for k in self.used}
         self.nodes: dict[str, tuple[Point3d, np.ndarray]] = {}  # source node id -> (point, region xy)
         self.by_cell: dict[tuple[int, int], Point3d] = {}
         self.lines: dict[str, LineString3d] = {}
@@ -185,11 +188,15 @@ class _Builder:
             return want
         h = int.from_bytes(hashlib.sha256(key.encode()).digest()[:8], "little")
         i = self.cfg.new_id_base + h % self.cfg.new_id_span
-        while i in used:
+        while i in used or i in self.reserved[kind]:
             i += 1
         used.add(i)
         self.new += 1
         return i
+
+    def reserve(self, kind: str, ids) -> None:
+        """Source ids (strings or ints) the export keeps: no new id of this kind may take them."""
+        self.reserved[kind].update(i for i in map(_int_id, ids) if i is not None)
 
     def _cell(self, xy: np.ndarray) -> tuple[int, int]:
         c = np.rint(xy / self.cfg.same_point_m)
@@ -226,6 +233,8 @@ class _Builder:
                 pid = int(nid)
                 self.used["point"].add(pid)
             else:
+                while self.next_point in self.used["point"] or self.next_point in self.reserved["point"]:
+                    self.next_point += 1
                 pid = self.next_point
                 self.next_point += 1
             p = Point3d(pid, float(proj[i, 0]), float(proj[i, 1]), 0.0)
@@ -350,6 +359,14 @@ def build_lanelet2_map(region: Region, version: int, elements: list[MapElement],
 
     l2_lanes = [ln for ln in lanes if ln.attrs.get("source") == LANELET2_SOURCE and "bounds" in ln.attrs]
     other_lanes = [ln for ln in lanes if ln.attrs.get("source") != LANELET2_SOURCE or "bounds" not in ln.attrs]
+    for ln in l2_lanes:
+        b.reserve("lanelet", [ln.attrs.get("lanelet")])
+        for d in ln.attrs["bounds"].values():
+            b.reserve("line", [d["way"]])
+            b.reserve("point", d["nodes"])
+    for el in (e for e in elements if e.attrs.get("source") == LANELET2_SOURCE):
+        b.reserve("line", [el.attrs.get(k) for k in ("way", "left_way", "right_way")])
+        b.reserve("lanelet", [el.attrs.get("lanelet")])
 
     def l2_bound(ln: Lane, side: str) -> LineString3d:
         pre, d = _lanelet2_prefix(ln), ln.attrs["bounds"][side]

@@ -12,13 +12,14 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import shapely
 from cli_run import run_cli
 from shapely.geometry import LineString
 
 lanelet2 = pytest.importorskip("lanelet2", reason="the lanelet2 package is not installed")
 
-from mapstore.crs import utm_region_at
-from mapstore.elements import DIVIDER, SDRoad
+from mapstore.crs import tmerc_region, utm_region_at
+from mapstore.elements import DIVIDER, Lane, MapElement, SDRoad
 from mapstore.importers import ImportResult
 from mapstore.importers.lanelet2 import read_lanelet2
 from mapstore.lanelet2_export import export_lanelet2, region_projector
@@ -178,3 +179,26 @@ def test_lanelet2_export_usage_errors(karlsruhe, tmp_path, capsys):
     code, _, err = run_cli(["export", "--format", "shapefile", "--db", db, "--region", REGION, tmp_path / "x.osm"],
                            capsys)
     assert code == 2 and "--format" in err
+
+
+def test_a_tmerc_region_exports_in_its_own_frame(tmp_path):
+    """No data needed: a transverse Mercator region (as the procedural worlds use) with two lanes in a row and a
+    dashed divider along them: a local Cartesian projector at the region's origin, the lanes' places to 1 cm, the
+    successor kept, the divider's type on the left bounds."""
+    region = tmerc_region("tm", 24.94, 60.17)
+    lanes = [Lane("a", LineString([(0, 0), (40, 0)]), 3.5, ["b"]), Lane("b", LineString([(40, 0), (80, 5)]), 3.5)]
+    div = MapElement("d", DIVIDER, LineString([(0, 1.75), (40, 1.75), (80, 6.75)]), {"dashed": True, "solid": False})
+    db = tmp_path / "m.duckdb"
+    with MapStore.open(db) as store:
+        store.import_result(ImportResult(region=region, elements=[div], lanes=lanes, source="test"))
+        rep = export_lanelet2(store, "tm", tmp_path / "tm.osm")
+    assert rep.projector.startswith("LocalCartesian") and rep.lanelets == 2
+    proj, _ = region_projector(region)
+    back = load(tmp_path / "tm.osm", proj)
+    n, edges, bad = routing(back)
+    assert n == 2 and edges["successor"] == 1 and bad == []
+    for ln in lanes:
+        ll = back.laneletLayer[rep.lanelet_of[ln.id]]
+        centre = (xy(ll.leftBound) + xy(ll.rightBound)) / 2.0
+        assert shapely.hausdorff_distance(LineString(centre), ln.centerline) < BOUND_TOL_M
+        assert tag(ll.leftBound, "subtype") == "dashed" and tag(ll.rightBound, "type") == "virtual"

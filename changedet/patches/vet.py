@@ -16,7 +16,11 @@ Per patch ("review rules": the patch needs a person):
   * continuity    - an end point of a new or moved line meets nothing: no prior element (other
                     than itself), no other new geometry of the patch, within `continuity_tol_m`;
   * size          - the patch retires more than `max_retire_share` of a tile's live elements, or
-                    has more than `max_ops` operations.
+                    has more than `max_ops` operations;
+  * lanelet2      - in a region with lanes, the map around the patch (`lanelet2_margin_m`) written as Lanelet2,
+                    loaded and routed by Lanelet2 itself, shows an error the same map without the patch does not
+                    have (`mapstore.lanelet2_validation`: load errors, checkValidity(), crossing bounds, dangling
+                    successors, crosswalks with no road under them). Skipped when lanelet2 is not installed.
 Outcome: `rejected` when no op survives the op rules; else `needs_review` when any review rule
 fires; else `approved`. Reasons name the op (kind, element id) and the numbers.
 """
@@ -52,6 +56,10 @@ class VetConfig:
     max_retire_share: float = 0.5  # retiring more than half a tile's elements needs manual approval
     max_ops: int = 50  # a patch larger than this needs manual approval (a group of tiles has ~10-30 elements)
     check_continuity: bool = True  # off for a region's first map (changedet.patches.bootstrap: no map to meet)
+    check_lanelet2: bool = True  # the lanelet2 rule (regions without lanes never run it)
+    # how far around the patch's geometry the lanelet2 rule builds the map: a lanelet is <= ~30 m long in city
+    # maps (mapping_example.osm: median 11 m), so its neighbours and successors are inside
+    lanelet2_margin_m: float = 30.0
 
 
 @dataclass
@@ -157,6 +165,25 @@ def _size(store: MapStore, patch: Patch, ops: list[Op], cfg: VetConfig) -> list[
     return out
 
 
+def _lanelet2(store: MapStore, patch: Patch, ops: list[Op], cfg: VetConfig) -> list[str]:
+    """Errors Lanelet2 finds in the map around the patch with its ops applied and not without them."""
+    geoms = [g for op in ops for g in (op.geom, op.old_geom) if g is not None]
+    if not cfg.check_lanelet2 or not geoms:
+        return []
+    try:
+        from mapstore.lanelet2_validation import new_issues
+    except ModuleNotFoundError:  # the lanelet2 package is optional at run time
+        return []
+    box = shapely.union_all(geoms).buffer(cfg.lanelet2_margin_m).bounds
+    lanes = store.lanes(patch.region, bbox=box)
+    if not lanes:
+        return []
+    v = store.current_version(patch.region) if patch.base_version is None else patch.base_version
+    els = store.elements(patch.region, v, bbox=box)
+    return [f"lanelet2: {i.message} (the map without the patch has no such error)"
+            for i in new_issues(store.get_region(patch.region), v, els, lanes, ops)]
+
+
 def vet(store: MapStore, patch: Patch, cfg: VetConfig = VetConfig()) -> VetResult:
     """Run every rule on a patch (does not write)."""
     kept, dropped, reasons = [], [], []
@@ -173,6 +200,7 @@ def vet(store: MapStore, patch: Patch, cfg: VetConfig = VetConfig()) -> VetResul
     review_reasons = [f"{_name(op)}: traversals disagree by {op.evidence['spread_m']:.2f} m > {cfg.max_spread_m} m"
                       for op in review]
     review_reasons += (_continuity(store, patch, kept, cfg) if cfg.check_continuity else []) + _size(store, patch, kept, cfg)
+    review_reasons += _lanelet2(store, patch, kept, cfg)
     status = "needs_review" if review_reasons else "approved"
     return VetResult(status, reasons + review_reasons or ["all rules passed"], kept, dropped)
 
