@@ -2,8 +2,9 @@
 
 Round trip of ../shared/data/lanelet2/mapping_example.osm (import, export, `lanelet2.io.load`): every lanelet loads,
 the routing graph has the original's lanelets and edges, bounds agree within 1 cm, ids are kept; a patched map keeps
-the ids of what did not change; AV2 and OpenDRIVE regions load and build a routing graph; a region without lanes is
-refused in one line."""
+the ids of what did not change; after three applied patches it loads and routes with no new error and the changelog
+counts their ops; AV2, OpenDRIVE and transverse Mercator regions load and build a routing graph; a region without
+lanes is refused in one line."""
 
 from __future__ import annotations
 
@@ -13,16 +14,21 @@ from pathlib import Path
 import numpy as np
 import pytest
 import shapely
+import shapely.affinity
 from cli_run import run_cli
 from shapely.geometry import LineString
 
 lanelet2 = pytest.importorskip("lanelet2", reason="the lanelet2 package is not installed")
 
+from changedet.patches.lifecycle import apply_patch, save_patch
+from changedet.patches.model import Patch
+from mapstore.changelog import change_counts, changelog_rows
 from mapstore.crs import tmerc_region, utm_region_at
-from mapstore.elements import DIVIDER, Lane, MapElement, SDRoad
+from mapstore.elements import DIVIDER, PED_CROSSING, Lane, MapElement, SDRoad
 from mapstore.importers import ImportResult
 from mapstore.importers.lanelet2 import read_lanelet2
 from mapstore.lanelet2_export import export_lanelet2, region_projector
+from mapstore.lanelet2_validation import validate_map
 from mapstore.store import MapStore
 from mapstore.versioning import Op, apply_ops
 
@@ -202,3 +208,43 @@ def test_a_tmerc_region_exports_in_its_own_frame(tmp_path):
         centre = (xy(ll.leftBound) + xy(ll.rightBound)) / 2.0
         assert shapely.hausdorff_distance(LineString(centre), ln.centerline) < BOUND_TOL_M
         assert tag(ll.leftBound, "subtype") == "dashed" and tag(ll.rightBound, "type") == "virtual"
+
+
+def test_three_applied_patches_export_validate_and_changelog(karlsruhe, tmp_path):
+    """Three applied patches (retire a divider, add a crossing on a road, move a bound divider): the map at the last
+    version loads and routes with no error the original lacks; the changelog from version 1 counts the ops; the new
+    crossing has the same Lanelet2 id in every export."""
+    db, original, proj = karlsruhe
+    work = tmp_path / "three.duckdb"
+    work.write_bytes(Path(db).read_bytes())
+    ev = {"support": 4, "confidence": 0.9}
+    with MapStore.open(work) as store:
+        live = {e.id: e for e in store.elements(REGION)}
+        lanes = store.lanes(REGION)
+        bound = {f"{ln.id.rsplit(':ll', 1)[0]}:w{ln.attrs['bounds'][s]['way']}" for ln in lanes for s in ("left", "right")}
+        loose = next(e for e in live.values() if e.cls == DIVIDER and e.id not in bound)
+        moved = next(live[w] for w in sorted(bound) if w in live and live[w].cls == DIVIDER)
+        mid = lanes[0].centerline.interpolate(0.5, normalized=True)
+        crossing = shapely.box(mid.x - 1.5, mid.y - 1.5, mid.x + 1.5, mid.y + 1.5)
+        ops = [[Op("retire", loose.id, DIVIDER, old_geom=loose.geom, base_hash=store.element_hash(loose), evidence=ev)],
+               [Op("add", "patch:xw1", PED_CROSSING, geom=crossing, attrs={}, evidence=ev)],
+               [Op("replace", moved.id, DIVIDER, geom=shapely.affinity.translate(moved.geom, 0.1, 0.1),
+                   old_geom=moved.geom, base_hash=store.element_hash(moved), evidence=ev)]]
+        for k, o in enumerate(ops):
+            p = Patch(f"P{k + 1}", REGION, [], o, {"base_version": store.current_version(REGION), "logs": ["a", "b"],
+                                                   "support": 4}, 0.9, status="approved")
+            save_patch(store, p)
+            apply_patch(store, p.patch_id)
+        assert store.current_version(REGION) == 4
+        reg = store.get_region(REGION)
+        before = {i.key for i in validate_map(reg, 1, store.elements(REGION, 1), lanes)}
+        after = validate_map(reg, 4, store.elements(REGION, 4), lanes)
+        assert [i.message for i in after if i.key not in before] == []
+        assert change_counts(changelog_rows(store, REGION, 1, 4)) == {"added": 1, "retired": 1, "modified": 1}
+        export_lanelet2(store, REGION, tmp_path / "v3.osm", version=3)
+        export_lanelet2(store, REGION, tmp_path / "v4.osm", version=4)
+    maps = {v: load(tmp_path / f"v{v}.osm", proj) for v in (3, 4)}
+    assert routing(maps[4])[2] == []
+    new = {v: {ll.id for ll in m.laneletLayer} - {ll.id for ll in original.laneletLayer} for v, m in maps.items()}
+    assert len(new[4]) == 1 and new[3] == new[4]  # the added crossing: one new lanelet, the same id in both exports
+    assert int(loose.attrs["way"]) not in {ls.id for ls in maps[4].lineStringLayer}
