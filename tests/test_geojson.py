@@ -300,21 +300,21 @@ def test_cli_errors_are_one_line(tmp_path: Path, capsys):
     with MapStore.open(db) as s:
         s.import_result(ImportResult(PIT, sample_map()))
         before = snapshot(s)
-    for args, needle in [
-        (["import", "geojson", str(bad), "--db", str(db), "--region", "pit"], "not valid JSON"),
-        (["import", "shapefile", str(bad), "--db", str(db), "--region", "pit"], "unknown import format"),
+    for args, needle, exit_code in [  # failures exit 1, usage errors (a malformed option) 2
+        (["import", "geojson", str(bad), "--db", str(db), "--region", "pit"], "not valid JSON", 1),
+        (["import", "shapefile", str(bad), "--db", str(db), "--region", "pit"], "unknown import format", 1),
         (
             ["export", "--db", str(tmp_path / "none.db"), "--region", "pit", str(tmp_path / "o.geojson")],
-            "no store",
+            "no store", 1,
         ),
-        (["export", "--db", str(db), "--region", "nope", str(tmp_path / "o.geojson")], "unknown region"),
+        (["export", "--db", str(db), "--region", "nope", str(tmp_path / "o.geojson")], "unknown region", 1),
         (
             ["export", "--db", str(db), "--region", "pit", "--bbox", "1,2", str(tmp_path / "o.geojson")],
-            "--bbox",
+            "--bbox", 2,
         ),
     ]:
         code, stdout, err = run_cli(args, capsys)
-        assert code == 1, (args, stdout, err)
+        assert code == exit_code, (args, stdout, err)
         assert err.startswith("error: ") and err.count("\n") == 1 and needle in err, err
     with MapStore.open(db, read_only=True) as s:
         assert snapshot(s) == before
