@@ -12,7 +12,9 @@ observations; only PGMapNet reads it):
   (`models.bev.rasterize`); the
   sensor frame from the log; frames batched through the network; outputs are the PACE
   probabilities (softmax of `pace_logits`), the refined mask beta and the scored vectors
-  (`models.priormaskmap.postprocess`, ego metres) above `score_threshold`.
+  (`models.priormaskmap.postprocess`, ego metres) above `score_threshold`. `InferConfig.backend` "onnx"
+  runs the same network as a cached ONNX export through ONNX Runtime (`changedet.frames.fast_infer`);
+  "torch", the default, is the reference.
 * `PGFrameSource(pg_checkpoint)` (`changedet.frames.pg_source`) - the same PriorMaskMap for PACE and beta (the
   decisions), PGMapNet for the vectors (the patches). `make_source("model", "pgmapnet")` or
   `"pgmapnet:PATH"` selects it: what `changedet run --model pgmapnet[:PATH]` passes through the flow.
@@ -39,6 +41,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from changedet.frames.fast_infer import BACKENDS, file_sha256, network_for, warn_once
 from changedet.frames.logs import DriveLog, LogError, read_ground_truth
 from changedet.frames.outputs import FrameOutputs, FrameVector
 from changedet.paths import ROOT
@@ -47,6 +50,7 @@ from models.bev import DEFAULT_GRID, NUM_POINTS, nearest_first, rasterize, resam
 
 DEFAULT_CHECKPOINT = ROOT / "models" / "weights" / "priormaskmap_tiny.pt"
 FRAME_SOURCES = ("model", "oracle")
+INFER_BACKENDS = BACKENDS  # "torch" (the reference) and "onnx" (changedet.frames.fast_infer)
 
 
 class FrameSourceError(RuntimeError):
@@ -62,10 +66,16 @@ class InferConfig:
     max_prior: int = 35  # prior instances per frame (the paper's N = 35; changedet.synth.dataset trains so)
     prior_capacity: int = 70  # prior instances passed on, nearest first: the network examines them N at a time
     num_points: int = NUM_POINTS  # points per prior vector fed to the network (20)
-    torch_threads: int | None = None  # intra-op threads for torch; None leaves torch's default
+    torch_threads: int | None = None  # intra-op threads of the network (torch, or the ONNX Runtime session of
+    #                                   backend "onnx"); None leaves the runtime's default
+    backend: str = "torch"  # one of INFER_BACKENDS: "torch" (the reference) or "onnx" (changedet.frames.fast_infer)
     region_margin_m: float = 500.0  # a pose farther than this outside the prior map's bbox is a bad log
     coverage_gap_cells: int = 1  # a cell between lidar returns up to 2 x this many cells apart counts as observed
     #                              (`sensor_coverage`): the network reads the neighbourhood, not the one 0.3 m cell
+
+    def __post_init__(self) -> None:
+        if self.backend not in INFER_BACKENDS:
+            raise ValueError(f"InferConfig.backend must be one of {', '.join(INFER_BACKENDS)}, got {self.backend!r}")
 
 
 def sensor_coverage(observed: np.ndarray, gap_cells: int) -> np.ndarray:
@@ -135,6 +145,7 @@ class OracleFrameSource:
 # ---------------------------------------------------------------- the model source
 
 _MODEL_CACHE: dict[str, Any] = {}  # checkpoint path -> (model, ModelConfig), one load per process
+_MODEL_SHA: dict[str, str] = {}  # checkpoint path -> sha256 of the bytes its cached model was loaded from
 _MODEL_LOCK = threading.Lock()
 
 
@@ -208,9 +219,23 @@ class ModelFrameSource:
         key = str(self.checkpoint.resolve())
         with _MODEL_LOCK:
             if key not in _MODEL_CACHE:
+                digest = file_sha256(self.checkpoint) if self.checkpoint.is_file() else ""
                 _MODEL_CACHE[key] = load_checkpoint(self.checkpoint)
+                _MODEL_SHA[key] = digest
             model, mcfg = _MODEL_CACHE[key]
         return model.to(self.device), mcfg
+
+    def network(self):
+        """What `frames` runs on a batch dict: the torch network ("torch"), or its cached ONNX export
+        (`InferConfig.backend` "onnx", CPU only; `changedet.frames.fast_infer.network_for`)."""
+        model, _ = self._model()
+        backend = self.config.backend
+        if backend != "torch" and self.device != "cpu":
+            warn_once(f"device:{self.device}", f"inference backend {backend!r} runs on the CPU only: "
+                                               f"PriorMaskMap runs on torch on {self.device}")
+            backend = "torch"
+        key = str(self.checkpoint.resolve())
+        return network_for(backend, model, self.checkpoint, _MODEL_SHA[key], self.config.torch_threads)
 
     def __getstate__(self) -> dict:  # the network itself is not shipped to workers: they load the file
         return {"checkpoint": str(self.checkpoint), "config": self.config, "device": self.device}
@@ -236,7 +261,8 @@ class ModelFrameSource:
         cfg = self.config
         if cfg.torch_threads is not None:
             torch.set_num_threads(cfg.torch_threads)
-        model, mcfg = self._model()
+        _, mcfg = self._model()
+        network = self.network()
         if log.sensor.shape[1] != mcfg.sensor_channels:
             raise LogError(f"log {log.log_id}: {log.sensor.shape[1]} sensor channels, the network takes "
                            f"{mcfg.sensor_channels}")
@@ -250,7 +276,7 @@ class ModelFrameSource:
             for k in ("prior_pts", "prior_cls", "prior_valid", "prior_raster"):
                 batch[k] = torch.from_numpy(np.stack([p[k] for p in priors])).to(self.device)
             with torch.inference_mode():
-                res = model(batch)
+                res = network(batch)
                 probs = res["pace_logits"].float().softmax(dim=1).cpu().numpy()  # (B, 3, H, W)
                 beta = res["beta"].float().cpu().numpy()[:, 0]  # (B, H, W)
                 dets = self.batch_vectors(poses, batch["sensor"], res, context, state)
@@ -265,5 +291,5 @@ class ModelFrameSource:
         return out
 
 
-__all__ = ["DEFAULT_CHECKPOINT", "FRAME_SOURCES", "FrameSource", "FrameSourceError", "InferConfig",
+__all__ = ["DEFAULT_CHECKPOINT", "FRAME_SOURCES", "INFER_BACKENDS", "FrameSource", "FrameSourceError", "InferConfig",
            "ModelFrameSource", "OracleFrameSource", "load_checkpoint", "log_seed", "prior_inputs", "sensor_coverage"]

@@ -1,0 +1,263 @@
+"""The fast inference path of PriorMaskMap: ONNX exports of the shipped checkpoint, built at first use and cached.
+
+`InferConfig.backend` picks the network a `ModelFrameSource` runs:
+
+* "torch" - the PyTorch forward (`PriorMaskMap.forward`), the reference;
+* "onnx"  - `models.onnx_export`: the network's dense part and its decoder pass exported to ONNX and run by
+  ONNX Runtime (the raster tokens and the loop over prior chunks stay in torch).
+
+An export is a build step of the checkpoint, never a second model: it lives under
+`changedet.paths.project_data_dir()/onnx/<checkpoint sha256[:16]>-v<EXPORT_VERSION>/`, keyed by the checkpoint
+file's sha256 and the export code version, with a manifest that records both and each graph's own sha256.
+Before a cached export is used, the manifest must name this checkpoint and version and every file must hash
+to its recorded sum and load in ONNX Runtime; anything else (a stale, truncated or edited export) is removed
+and rebuilt, with a warning. A fresh export is checked against the torch stages on a probe batch
+(`EXPORT_CHECK_ATOL`) before it is kept. Where onnxruntime is not installed, or the export cannot be built, the
+torch forward runs and a warning says so once per process.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+import tempfile
+import threading
+import warnings
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from changedet.paths import project_data_dir
+
+BACKENDS = ("torch", "onnx")
+CACHE_SUBDIR = "onnx"  # under project_data_dir()
+MANIFEST = "manifest.json"
+DENSE_FILE = "dense.onnx"
+EXPORT_CHECK_ATOL = 1e-3  # ours: largest |ONNX - torch| of pace_logits / beta / pred_* on the probe batch for a
+#                           fresh export to be kept (float32 graph rewrites give ~3e-5 on the shipped checkpoint)
+HASH_CHUNK = 1 << 20  # bytes read at a time when hashing a file
+
+_WARNED: set[str] = set()  # warnings said once per process
+_LOCK = threading.Lock()
+_BUILD_LOCK = threading.Lock()
+_NETWORKS: dict[tuple, Any] = {}  # (checkpoint sha256, backend, threads) -> staged network, one build per process
+
+
+def warn_once(key: str, message: str) -> None:
+    with _LOCK:
+        if key in _WARNED:
+            return
+        _WARNED.add(key)
+    warnings.warn(message, RuntimeWarning, stacklevel=3)
+
+
+def file_sha256(path: Path) -> str:
+    """Hex sha256 of a file's bytes."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(HASH_CHUNK), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def onnxruntime_available() -> bool:
+    try:
+        import onnxruntime  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+def cache_root() -> Path:
+    return project_data_dir() / CACHE_SUBDIR
+
+
+def decode_file(n_prior: int) -> str:
+    return f"decode_n{n_prior}.onnx"
+
+
+@dataclass(frozen=True)
+class ExportKey:
+    """What an export is of: the checkpoint's sha256 and the export code's version."""
+
+    checkpoint_sha256: str
+    export_version: int
+
+    @property
+    def dirname(self) -> str:
+        return f"{self.checkpoint_sha256[:16]}-v{self.export_version}"
+
+
+def export_key(checkpoint_sha256: str) -> ExportKey:
+    """The key of the export of the checkpoint whose file hashes to `checkpoint_sha256`, by this export code."""
+    from models.onnx_export import EXPORT_VERSION
+
+    return ExportKey(checkpoint_sha256, EXPORT_VERSION)
+
+
+class StaleExport(RuntimeError):
+    """A cached export that does not match its checkpoint, its code version or its own recorded hashes."""
+
+
+def read_manifest(folder: Path, key: ExportKey) -> dict:
+    """The manifest of a cached export, checked against `key` and against each file's sha256 (StaleExport)."""
+    try:
+        man = json.loads((folder / MANIFEST).read_text())
+    except (OSError, ValueError) as e:
+        raise StaleExport(f"{folder}: no readable manifest ({e})") from None
+    if man.get("checkpoint_sha256") != key.checkpoint_sha256 or man.get("export_version") != key.export_version:
+        raise StaleExport(f"{folder}: export of another checkpoint or export version")
+    for name, digest in man.get("files", {}).items():
+        p = folder / name
+        if not p.is_file() or file_sha256(p) != digest:
+            raise StaleExport(f"{folder}: {name} is missing or does not match its recorded sha256")
+    if DENSE_FILE not in man.get("files", {}):
+        raise StaleExport(f"{folder}: the manifest lists no {DENSE_FILE}")
+    return man
+
+
+def _check_against_torch(net, dense, decode, n_prior: int) -> None:
+    """A fresh export against the torch stages on the probe batch (StaleExport when they differ)."""
+    import torch
+
+    from models.onnx_export import StagedNetwork, probe_batch, torch_staged
+
+    batch = probe_batch(net, n_prior)
+    with torch.inference_mode():
+        ref = torch_staged(net)(batch)
+        out = StagedNetwork(net, dense, decode)(batch)
+    for k in ("pace_logits", "beta", "pred_logits", "pred_pts"):
+        err = float((ref[k] - out[k]).abs().max())
+        if not err <= EXPORT_CHECK_ATOL:
+            raise StaleExport(f"fresh ONNX export differs from torch in {k} by {err:.3g} (> {EXPORT_CHECK_ATOL})")
+
+
+def _write_manifest(folder: Path, key: ExportKey, checkpoint: Path) -> None:
+    import torch
+
+    from models.onnx_export import OPSET
+
+    files = {p.name: file_sha256(p) for p in sorted(folder.glob("*.onnx"))}
+    man = {"checkpoint_sha256": key.checkpoint_sha256, "export_version": key.export_version,
+           "checkpoint": str(checkpoint), "opset": OPSET, "torch": torch.__version__, "files": files}
+    tmp = folder / (MANIFEST + ".tmp")
+    tmp.write_text(json.dumps(man, indent=1))
+    os.replace(tmp, folder / MANIFEST)
+
+
+def build_export(net, checkpoint: Path, key: ExportKey, root: Path, threads: int | None) -> Path:
+    """Export the dense graph and the decode graph for chunks of N into root/<key.dirname>, check it against
+    torch, and move it in place atomically (a folder built beside it, then renamed). Returns the folder."""
+    from models.onnx_export import (
+        DECODE_INPUTS,
+        DENSE_INPUTS,
+        ChunkedDecode,
+        OrtStage,
+        export_decode,
+        export_dense,
+        ort_session,
+    )
+
+    root.mkdir(parents=True, exist_ok=True)
+    final = root / key.dirname
+    tmp = Path(tempfile.mkdtemp(prefix=key.dirname + ".", dir=root))
+    try:
+        n = net.cfg.num_prior_instances
+        export_dense(net, tmp / DENSE_FILE)
+        export_decode(net, tmp / decode_file(n), n)
+        dense = OrtStage(ort_session(tmp / DENSE_FILE, threads), DENSE_INPUTS)
+        decode = ChunkedDecode({n: OrtStage(ort_session(tmp / decode_file(n), threads), DECODE_INPUTS)}, None)
+        _check_against_torch(net, dense, decode, n)
+        _write_manifest(tmp, key, checkpoint)
+        if final.exists():
+            shutil.rmtree(final, ignore_errors=True)
+        os.replace(tmp, final)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return final
+
+
+def _add_decode(net, folder: Path, key: ExportKey, checkpoint: Path, n_prior: int, threads: int | None):
+    """The decode graph for a chunk of n_prior instances, exported into the cached folder on first use."""
+    from models.onnx_export import DECODE_INPUTS, OrtStage, export_decode, ort_session
+
+    with _LOCK:
+        path = folder / decode_file(n_prior)
+        if not path.is_file():
+            tmp = folder / (decode_file(n_prior) + ".tmp")
+            export_decode(net, tmp, n_prior)
+            os.replace(tmp, path)
+            _write_manifest(folder, key, checkpoint)
+    return OrtStage(ort_session(path, threads), DECODE_INPUTS)
+
+
+def load_export(net, checkpoint: Path, checkpoint_sha256: str, threads: int | None, root: Path | None = None):
+    """A `models.onnx_export.StagedNetwork` over the cached ONNX export of `net`, the network loaded from
+    `checkpoint` whose bytes hash to `checkpoint_sha256` (built, or rebuilt with a warning when the cached one
+    is stale or does not load). Raises on a failed build (the caller falls back)."""
+    from models.onnx_export import (
+        DECODE_INPUTS,
+        DENSE_INPUTS,
+        ChunkedDecode,
+        OrtStage,
+        StagedNetwork,
+        ort_session,
+    )
+
+    root = cache_root() if root is None else Path(root)
+    key = export_key(checkpoint_sha256)
+    folder = root / key.dirname
+    n = net.cfg.num_prior_instances
+    sessions = None
+    if folder.exists():
+        try:
+            man = read_manifest(folder, key)
+            dense = OrtStage(ort_session(folder / DENSE_FILE, threads), DENSE_INPUTS)
+            sessions = {int(f.removeprefix("decode_n").removesuffix(".onnx")):
+                        OrtStage(ort_session(folder / f, threads), DECODE_INPUTS)
+                        for f in man["files"] if f.startswith("decode_n")}
+        except Exception as e:  # noqa: BLE001  a stale hash, a file ONNX Runtime cannot load: rebuild, say so
+            warnings.warn(f"cached ONNX export {folder} is unusable ({str(e).splitlines()[0]}); rebuilding it",
+                          RuntimeWarning, stacklevel=2)
+            sessions = None
+    if sessions is None or n not in sessions:
+        folder = build_export(net, checkpoint, key, root, threads)
+        dense = OrtStage(ort_session(folder / DENSE_FILE, threads), DENSE_INPUTS)
+        sessions = {n: OrtStage(ort_session(folder / decode_file(n), threads), DECODE_INPUTS)}
+    return StagedNetwork(net, dense, ChunkedDecode(
+        sessions, lambda k: _add_decode(net, folder, key, checkpoint, k, threads)))
+
+
+def network_for(backend: str, net, checkpoint: Path, checkpoint_sha256: str, threads: int | None):
+    """The callable a ModelFrameSource runs: batch dict -> outputs dict (pace_logits, beta, pred_logits,
+    pred_pts). "torch" is `net` itself; "onnx" the cached export of it (keyed by `checkpoint_sha256`, the hash
+    of the bytes `net` was loaded from; torch, with a warning once, where onnxruntime is missing or the export
+    cannot be built)."""
+    if backend not in BACKENDS:
+        raise ValueError(f"unknown inference backend {backend!r}; expected one of {', '.join(BACKENDS)}")
+    if backend == "torch":
+        return net
+    if not onnxruntime_available():
+        warn_once("no-ort", "onnxruntime is not installed: PriorMaskMap runs on the torch reference path "
+                             "(pip install onnxruntime for InferConfig.backend='onnx')")
+        return net
+    checkpoint = Path(checkpoint)
+    try:
+        key = (checkpoint_sha256, backend, threads)
+        with _BUILD_LOCK:  # one build per process, whichever worker thread asks first
+            cached = _NETWORKS.get(key)
+            if cached is None:
+                cached = _NETWORKS[key] = load_export(net, checkpoint, checkpoint_sha256, threads)
+        return cached
+    except Exception as e:  # noqa: BLE001  never a silent wrong export: say it, run the reference
+        warn_once(f"export-failed:{checkpoint}", f"ONNX export of {checkpoint} failed "
+                                                  f"({str(e).splitlines()[0] if str(e) else type(e).__name__}): "
+                                                  f"PriorMaskMap runs on the torch reference path")
+        return net
+
+
+__all__ = ["BACKENDS", "EXPORT_CHECK_ATOL", "ExportKey", "StaleExport", "build_export", "cache_root", "export_key",
+           "file_sha256", "load_export", "network_for", "onnxruntime_available", "read_manifest", "warn_once"]
