@@ -17,13 +17,15 @@ is cut in three:
 `decode` runs once for the first N prior instances and once per later chunk of N, exactly as the torch
 forward does (the chunk loop stays in Python). The batch axis is dynamic; N is the network's
 `num_prior_instances` (a shorter last chunk gets a graph of its own, exported on demand). The seg head
-(training only) is not exported. Tensors in, tensors out: models/ imports no part of changedet (the cache
+(training only) is not exported. `quantize_dense` writes a static int8 version of the dense graph (its
+convolutions; calibration batches come from the caller). Tensors in, tensors out: models/ imports no part of changedet (the cache
 of exports lives in `changedet.frames.fast_infer`).
 """
 
 from __future__ import annotations
 
 import warnings
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -194,6 +196,59 @@ def export_decode(net: PriorMaskMap, path: Path, n_prior: int | None = None, ops
     _export(DecodeStage(net).eval(), args, path, DECODE_INPUTS, DECODE_OUTPUTS, opset)
 
 
+@dataclass(frozen=True)
+class Int8Config:
+    """Static int8 quantisation of the dense graph's convolutions (onnxruntime.quantization.quantize_static)."""
+
+    calibration_frames: int = 64  # ours: training-town frames the activation ranges are read from
+    calibration_batch: int = 4  # frames per calibration forward pass
+    calibration_seed: int = 0
+    method: str = "percentile"  # ours: "percentile" (99.999 %) or "minmax"; percentile agreed better on val frames
+    # ours: the full-resolution convolutions (the stem, PACE's head, the gate's 1x1) stay float: they are a
+    # small share of the MACs and most of the int8 error in the 0.3 m logits
+    float_nodes: tuple[str, ...] = ("/encoder/stem/stem.0/Conv", "/pace/head_in/Conv", "/pace/head/head.0/Conv",
+                                    "/pace/head/head.3/Conv", "/crm/phi/phi.1/Conv")
+
+    def record(self) -> dict:
+        """What the quantised graph depends on, for the export's manifest."""
+        return {"frames": self.calibration_frames, "batch": self.calibration_batch, "seed": self.calibration_seed,
+                "method": self.method, "float_nodes": list(self.float_nodes), "split": "train"}
+
+
+def quantize_dense(src: Path, dst: Path, calibration, cfg: Int8Config = Int8Config()) -> None:
+    """Write the int8 (QDQ, per-channel int8 weights, uint8 activations) version of the dense graph at `src`
+    to `dst`. calibration: an iterable of {"sensor": (B, C_s, H, W), "prior_raster": (B, 3, H, W)} float32
+    numpy batches (the caller draws them from the training towns only)."""
+    from onnxruntime.quantization import (
+        CalibrationDataReader,
+        CalibrationMethod,
+        QuantFormat,
+        QuantType,
+        quantize_static,
+    )
+    from onnxruntime.quantization.shape_inference import quant_pre_process
+
+    methods = {"percentile": CalibrationMethod.Percentile, "minmax": CalibrationMethod.MinMax}
+    if cfg.method not in methods:
+        raise ValueError(f"Int8Config.method must be one of {', '.join(methods)}, got {cfg.method!r}")
+
+    class Reader(CalibrationDataReader):
+        def __init__(self) -> None:
+            self.it = iter(calibration)
+
+        def get_next(self):
+            return next(self.it, None)
+
+    pre = dst.with_suffix(".pre.onnx")
+    try:
+        quant_pre_process(str(src), str(pre))  # shape inference and graph clean-up, as quantize_static asks
+        quantize_static(str(pre), str(dst), Reader(), quant_format=QuantFormat.QDQ, op_types_to_quantize=["Conv"],
+                        per_channel=True, activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8,
+                        calibrate_method=methods[cfg.method], nodes_to_exclude=list(cfg.float_nodes))
+    finally:
+        pre.unlink(missing_ok=True)
+
+
 class OrtStage:
     """An ONNX Runtime session called like a torch stage: torch tensors in (CPU), torch tensors out."""
 
@@ -239,5 +294,5 @@ class ChunkedDecode:
 
 
 __all__ = ["DECODE_INPUTS", "DECODE_OUTPUTS", "DENSE_INPUTS", "DENSE_OUTPUTS", "EXPORT_VERSION", "OPSET",
-           "ChunkedDecode", "DecodeStage", "DenseStage", "OrtStage", "StagedNetwork", "export_decode",
-           "export_dense", "ort_session", "probe_batch", "torch_staged"]
+           "ChunkedDecode", "DecodeStage", "DenseStage", "Int8Config", "OrtStage", "StagedNetwork", "export_decode",
+           "export_dense", "ort_session", "probe_batch", "quantize_dense", "torch_staged"]

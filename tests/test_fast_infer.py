@@ -3,7 +3,7 @@ reference (issue 31).
 
 On the shipped checkpoint: the staged torch forward is the model's forward exactly; the ONNX path on the same
 batch (synthetic frames, and a simulated log through the frame source) agrees on the PACE argmax, beta, the
-class logits and points, and the decoded vectors within the tolerances below. The cache: a corrupt or edited
+class logits and points, and the decoded vectors within the tolerances below; the int8 path within looser ones. The cache: a corrupt or edited
 export is rebuilt (with a warning), a changed checkpoint gets an export of its own, a missing onnxruntime runs
 the torch path with one warning. Every export goes into a temporary CHANGEDET_HOME.
 """
@@ -29,7 +29,7 @@ from mapstore.crs import tmerc_region
 from mapstore.importers import ImportResult
 from mapstore.store import MapStore
 from models.config import tiny
-from models.onnx_export import DENSE_INPUTS, probe_batch, torch_staged
+from models.onnx_export import DENSE_INPUTS, Int8Config, probe_batch, torch_staged
 from models.priormaskmap import build_model, postprocess
 from models.synthetic import synthetic_batch
 from models.train import save_weights
@@ -44,6 +44,13 @@ CLS_LOGIT_ATOL = 1e-3  # decoder class logits
 PTS_ATOL = 1e-4  # normalised points (1e-4 of 60 m = 6 mm)
 VECTOR_ATOL_M = 0.02  # decoded vectors, ego metres: the issue's 2 cm for patch geometry
 SCORE_ATOL = 1e-3
+# onnx-int8 (measured on the shipped checkpoint: 99.97 % of a simulated log's cells and 99.85 % of 32 validation
+# frames' agree; beta differs by 0.0014 on average; 90 % of the vectors within 5 cm of their reference)
+INT8_PACE_ARGMAX_AGREEMENT = 0.995  # the issue's target holds for int8 too
+INT8_BETA_MEAN_ATOL = 0.01
+INT8_VECTOR_COUNT_SHARE = 0.1  # decoded vectors: counts within 10 %
+INT8_VECTOR_P90_M = 0.2  # ... and 90 % of the reference vectors have an int8 one of their class within 0.2 m
+INT8_CALIBRATION_FRAMES = 16  # fewer than Int8Config's 64: a fast test
 STAGED_ATOL = 1e-6  # the torch stages are the model's own modules in the model's order
 FRAMES = 4  # frames of the synthetic batch
 PRIOR_SLOTS = 70  # = InferConfig.prior_capacity: two chunks of the network's N = 35
@@ -118,18 +125,25 @@ def _same_vectors(a: list, b: list) -> None:
         assert np.abs(pa - pb).max() <= VECTOR_ATOL_M
 
 
-def test_the_frame_source_on_onnx_gives_the_reference_frames(shipped, tmp_path):
-    """A simulated log through ModelFrameSource, backend "torch" and "onnx": the same PACE, beta and vectors."""
+@pytest.fixture(scope="module")
+def sim_log(tmp_path_factory, shipped):
+    """A short simulated drive over the procedural world: (log, prior index, the torch reference frames)."""
+    root = tmp_path_factory.mktemp("fast_infer")
     w = procedural_world()
-    with MapStore.open(tmp_path / "store.duckdb") as st:
+    with MapStore.open(root / "store.duckdb") as st:
         st.import_result(ImportResult(tmerc_region(REGION, 24.94, 60.17), w.elements, w.lanes, source="procedural"))
-        simulate(st, REGION, tmp_path / "logs", SIM)
+        simulate(st, REGION, root / "logs", SIM)
         snap = PriorSnapshot.from_store(st, REGION, context=False)
-    log = read_log(list_logs(tmp_path / "logs")[0])
-    ref = ModelFrameSource(config=InferConfig(torch_threads=1)).frames(log, snap.index)
+    log = read_log(list_logs(root / "logs")[0])
+    return log, snap.index, ModelFrameSource(config=InferConfig(torch_threads=1)).frames(log, snap.index)
+
+
+def test_the_frame_source_on_onnx_gives_the_reference_frames(sim_log):
+    """A simulated log through ModelFrameSource, backend "torch" and "onnx": the same PACE, beta and vectors."""
+    log, index, ref = sim_log
     with warnings.catch_warnings():
         warnings.simplefilter("error")  # no fallback warning: the export builds
-        fast = ModelFrameSource(config=InferConfig(torch_threads=1, backend="onnx")).frames(log, snap.index)
+        fast = ModelFrameSource(config=InferConfig(torch_threads=1, backend="onnx")).frames(log, index)
     assert len(ref) == len(fast) == len(log)
     cells = agree = 0
     for r, f in zip(ref, fast):
@@ -140,6 +154,27 @@ def test_the_frame_source_on_onnx_gives_the_reference_frames(shipped, tmp_path):
         _same_vectors([(v.cls, v.pts, v.score) for v in r.vectors], [(v.cls, v.pts, v.score) for v in f.vectors])
     assert agree / cells >= PACE_ARGMAX_AGREEMENT
     assert sum(len(r.vectors) for r in ref) > 0  # the vectors compared are not none at all
+
+
+def test_int8_agrees_with_torch_within_its_looser_tolerances(sim_log, monkeypatch):
+    """Backend "onnx-int8" (the dense graph's convolutions in int8, calibrated on training-town frames) on the
+    same log: the PACE argmax on the issue's share of cells, beta and the vectors within looser tolerances."""
+    monkeypatch.setattr(fast_infer, "INT8_CONFIG", Int8Config(calibration_frames=INT8_CALIBRATION_FRAMES))
+    log, index, ref = sim_log
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", RuntimeWarning)  # no fallback: the int8 graph builds and passes its check
+        fast = ModelFrameSource(config=InferConfig(torch_threads=1, backend="onnx-int8")).frames(log, index)
+    agree = np.mean([(r.pace_probs.argmax(0) == f.pace_probs.argmax(0)).mean() for r, f in zip(ref, fast)])
+    assert agree >= INT8_PACE_ARGMAX_AGREEMENT
+    assert np.mean([np.abs(r.beta - f.beta).mean() for r, f in zip(ref, fast)]) <= INT8_BETA_MEAN_ATOL
+    n_ref, n_fast = sum(len(r.vectors) for r in ref), sum(len(f.vectors) for f in fast)
+    assert abs(n_ref - n_fast) <= INT8_VECTOR_COUNT_SHARE * n_ref
+    dist = [min((np.abs(v.pts - u.pts).max() for u in f.vectors if u.cls == v.cls), default=np.inf)
+            for r, f in zip(ref, fast) for v in r.vectors]  # each reference vector to its nearest int8 one, metres
+    assert np.quantile(dist, 0.9) <= INT8_VECTOR_P90_M
+    folder = next(fast_infer.cache_root().iterdir())
+    man = fast_infer.read_manifest(folder, fast_infer.export_key(fast_infer.file_sha256(DEFAULT_CHECKPOINT)))
+    assert man["int8"]["split"] == "train" and fast_infer.DENSE_INT8_FILE in man["files"]
 
 
 def test_a_corrupt_cached_export_is_rebuilt(shipped):
@@ -223,5 +258,5 @@ def test_a_failed_export_runs_the_torch_path_with_a_warning(shipped, monkeypatch
 def test_the_backend_is_checked():
     with pytest.raises(ValueError, match="backend"):
         InferConfig(backend="tensorrt")
-    assert InferConfig().backend == "torch" and "onnx" in fast_infer.BACKENDS
+    assert InferConfig().backend == "torch" and {"onnx", "onnx-int8"} <= set(fast_infer.BACKENDS)
     assert DENSE_INPUTS == ("sensor", "prior_raster")

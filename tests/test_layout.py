@@ -17,7 +17,9 @@ BESIDE = ("synth", "bench", "training")
 # input rasters and anchors, which live with the scenario engine because training renders the same inputs
 # (docs/decisions.md, "Layout"); the lidar input moved below the flow (changedet/sensor, issue 28)
 ALLOWED_BESIDE = {("frames.pg_source", "synth.pg_inputs"), ("frames.pg_source", "synth.sdmap"),
-                  ("frames.pg_source", "synth.sd_anchors")}
+                  ("frames.pg_source", "synth.sd_anchors"),
+                  # the int8 export is calibrated on the training towns' frames, which training renders (issue 31)
+                  ("frames.fast_infer", "synth.dataset")}
 
 
 def _module_name(path: Path) -> str:

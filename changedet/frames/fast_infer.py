@@ -5,6 +5,9 @@
 * "torch" - the PyTorch forward (`PriorMaskMap.forward`), the reference;
 * "onnx"  - `models.onnx_export`: the network's dense part and its decoder pass exported to ONNX and run by
   ONNX Runtime (the raster tokens and the loop over prior chunks stay in torch).
+* "onnx-int8" - the same with the dense part's convolutions statically quantised to int8
+  (`models.onnx_export.quantize_dense`), calibrated on training-town frames only
+  (`changedet.synth.dataset.build_split("train", ...)`); the decoder graph stays float32.
 
 An export is a build step of the checkpoint, never a second model: it lives under
 `changedet.paths.project_data_dir()/onnx/<checkpoint sha256[:16]>-v<EXPORT_VERSION>/`, keyed by the checkpoint
@@ -12,7 +15,8 @@ file's sha256 and the export code version, with a manifest that records both and
 Before a cached export is used, the manifest must name this checkpoint and version and every file must hash
 to its recorded sum and load in ONNX Runtime; anything else (a stale, truncated or edited export) is removed
 and rebuilt, with a warning. A fresh export is checked against the torch stages on a probe batch
-(`EXPORT_CHECK_ATOL`) before it is kept. Where onnxruntime is not installed, or the export cannot be built, the
+(`EXPORT_CHECK_ATOL`) before it is kept; a fresh int8 graph against torch's PACE argmax on its calibration
+frames (`INT8_CHECK_AGREEMENT`), its calibration recorded in the manifest. Where onnxruntime is not installed, or the export cannot be built, the
 torch forward runs and a warning says so once per process.
 """
 
@@ -31,10 +35,13 @@ from typing import Any
 
 from changedet.paths import project_data_dir
 
-BACKENDS = ("torch", "onnx")
+BACKENDS = ("torch", "onnx", "onnx-int8")
 CACHE_SUBDIR = "onnx"  # under project_data_dir()
 MANIFEST = "manifest.json"
 DENSE_FILE = "dense.onnx"
+DENSE_INT8_FILE = "dense_int8.onnx"
+INT8_CHECK_AGREEMENT = 0.99  # ours: PACE argmax agreement with torch on the calibration frames for a fresh int8
+#                              graph to be kept (the shipped checkpoint: 99.8 % of the cells of 32 validation frames)
 EXPORT_CHECK_ATOL = 1e-3  # ours: largest |ONNX - torch| of pace_logits / beta / pred_* on the probe batch for a
 #                           fresh export to be kept (float32 graph rewrites give ~3e-5 on the shipped checkpoint)
 HASH_CHUNK = 1 << 20  # bytes read at a time when hashing a file
@@ -134,14 +141,20 @@ def _check_against_torch(net, dense, decode, n_prior: int) -> None:
             raise StaleExport(f"fresh ONNX export differs from torch in {k} by {err:.3g} (> {EXPORT_CHECK_ATOL})")
 
 
-def _write_manifest(folder: Path, key: ExportKey, checkpoint: Path) -> None:
+def _write_manifest(folder: Path, key: ExportKey, checkpoint: Path, int8: dict | None = None) -> None:
+    """The manifest of the graphs in `folder`; int8: the calibration record of dense_int8.onnx (None keeps the
+    record the manifest has)."""
     import torch
 
     from models.onnx_export import OPSET
 
+    if int8 is None and (folder / MANIFEST).is_file():
+        int8 = json.loads((folder / MANIFEST).read_text()).get("int8")
     files = {p.name: file_sha256(p) for p in sorted(folder.glob("*.onnx"))}
     man = {"checkpoint_sha256": key.checkpoint_sha256, "export_version": key.export_version,
            "checkpoint": str(checkpoint), "opset": OPSET, "torch": torch.__version__, "files": files}
+    if int8 is not None and DENSE_INT8_FILE in files:
+        man["int8"] = int8
     tmp = folder / (MANIFEST + ".tmp")
     tmp.write_text(json.dumps(man, indent=1))
     os.replace(tmp, folder / MANIFEST)
@@ -194,10 +207,79 @@ def _add_decode(net, folder: Path, key: ExportKey, checkpoint: Path, n_prior: in
     return OrtStage(ort_session(path, threads), DECODE_INPUTS)
 
 
-def load_export(net, checkpoint: Path, checkpoint_sha256: str, threads: int | None, root: Path | None = None):
+INT8_CONFIG = None  # a models.onnx_export.Int8Config for backend "onnx-int8"; None: its defaults
+
+
+def int8_config():
+    from models.onnx_export import Int8Config
+
+    return INT8_CONFIG if INT8_CONFIG is not None else Int8Config()
+
+
+def calibration_batches(cfg):
+    """Training-town frames for the int8 calibration (`changedet.synth.dataset.build_split("train", ...)`, the
+    towns the network was trained on; never the validation maps): {"sensor", "prior_raster"} float32 batches."""
+    from changedet.synth.dataset import build_split
+
+    frames = build_split("train", cfg.calibration_frames, cfg.calibration_seed)
+    return [{"sensor": b["sensor"].numpy(), "prior_raster": b["prior_raster"].numpy()}
+            for b in frames.batches(cfg.calibration_batch, shuffle=False)]
+
+
+def _check_int8(net, dense_int8, calibration: list[dict]) -> None:
+    """A fresh int8 graph against the torch stages on the calibration frames (StaleExport below INT8_CHECK_AGREEMENT)."""
+    import torch
+
+    from models.onnx_export import DenseStage
+
+    stage = DenseStage(net).eval()
+    agree = cells = 0
+    for b in calibration:
+        sensor, raster = torch.from_numpy(b["sensor"]), torch.from_numpy(b["prior_raster"])
+        with torch.inference_mode():
+            ref = stage(sensor, raster)[0].argmax(1)
+        agree += int((dense_int8(sensor, raster)[0].argmax(1) == ref).sum())
+        cells += ref.numel()
+    if not agree / cells >= INT8_CHECK_AGREEMENT:
+        raise StaleExport(f"int8 graph agrees with torch on {agree / cells:.4f} of the PACE cells "
+                          f"(< {INT8_CHECK_AGREEMENT})")
+
+
+def _int8_dense(net, folder: Path, key: ExportKey, checkpoint: Path, threads: int | None, cfg):
+    """The int8 dense graph of the cached export in `folder`: used when the manifest vouches for it with this
+    calibration (its hash was checked by read_manifest), else quantised, checked and recorded now."""
+    from models.onnx_export import DENSE_INPUTS, OrtStage, ort_session, quantize_dense
+
+    man = read_manifest(folder, key)
+    path = folder / DENSE_INT8_FILE
+    if man.get("int8") == cfg.record() and DENSE_INT8_FILE in man["files"]:
+        try:
+            return OrtStage(ort_session(path, threads), DENSE_INPUTS)
+        except Exception as e:  # noqa: BLE001  a file ONNX Runtime cannot load: quantise again, say so
+            warnings.warn(f"cached int8 graph {path} is unusable ({str(e).splitlines()[0]}); rebuilding it",
+                          RuntimeWarning, stacklevel=2)
+    elif DENSE_INT8_FILE in man["files"]:
+        warnings.warn(f"cached int8 graph {path} was calibrated otherwise; rebuilding it", RuntimeWarning, stacklevel=2)
+    calibration = calibration_batches(cfg)
+    tmp = folder / (DENSE_INT8_FILE + ".tmp")
+    try:
+        quantize_dense(folder / DENSE_FILE, tmp, calibration, cfg)
+        stage = OrtStage(ort_session(tmp, threads), DENSE_INPUTS)
+        _check_int8(net, stage, calibration)
+        with _LOCK:
+            os.replace(tmp, path)
+            _write_manifest(folder, key, checkpoint, int8=cfg.record())
+    finally:
+        tmp.unlink(missing_ok=True)
+    return OrtStage(ort_session(path, threads), DENSE_INPUTS)
+
+
+def load_export(net, checkpoint: Path, checkpoint_sha256: str, threads: int | None, root: Path | None = None,
+                int8=None):
     """A `models.onnx_export.StagedNetwork` over the cached ONNX export of `net`, the network loaded from
     `checkpoint` whose bytes hash to `checkpoint_sha256` (built, or rebuilt with a warning when the cached one
-    is stale or does not load). Raises on a failed build (the caller falls back)."""
+    is stale or does not load); int8: a `models.onnx_export.Int8Config` to run the int8 dense graph (the decoder
+    stays float). Raises on a failed build (the caller falls back)."""
     from models.onnx_export import (
         DECODE_INPUTS,
         DENSE_INPUTS,
@@ -227,6 +309,8 @@ def load_export(net, checkpoint: Path, checkpoint_sha256: str, threads: int | No
         folder = build_export(net, checkpoint, key, root, threads)
         dense = OrtStage(ort_session(folder / DENSE_FILE, threads), DENSE_INPUTS)
         sessions = {n: OrtStage(ort_session(folder / decode_file(n), threads), DECODE_INPUTS)}
+    if int8 is not None:
+        dense = _int8_dense(net, folder, key, checkpoint, threads, int8)
     return StagedNetwork(net, dense, ChunkedDecode(
         sessions, lambda k: _add_decode(net, folder, key, checkpoint, k, threads)))
 
@@ -234,8 +318,8 @@ def load_export(net, checkpoint: Path, checkpoint_sha256: str, threads: int | No
 def network_for(backend: str, net, checkpoint: Path, checkpoint_sha256: str, threads: int | None):
     """The callable a ModelFrameSource runs: batch dict -> outputs dict (pace_logits, beta, pred_logits,
     pred_pts). "torch" is `net` itself; "onnx" the cached export of it (keyed by `checkpoint_sha256`, the hash
-    of the bytes `net` was loaded from; torch, with a warning once, where onnxruntime is missing or the export
-    cannot be built)."""
+    of the bytes `net` was loaded from); "onnx-int8" the same with the int8 dense graph. Torch, with a warning
+    once, where onnxruntime is missing or the export cannot be built."""
     if backend not in BACKENDS:
         raise ValueError(f"unknown inference backend {backend!r}; expected one of {', '.join(BACKENDS)}")
     if backend == "torch":
@@ -250,7 +334,8 @@ def network_for(backend: str, net, checkpoint: Path, checkpoint_sha256: str, thr
         with _BUILD_LOCK:  # one build per process, whichever worker thread asks first
             cached = _NETWORKS.get(key)
             if cached is None:
-                cached = _NETWORKS[key] = load_export(net, checkpoint, checkpoint_sha256, threads)
+                int8 = int8_config() if backend == "onnx-int8" else None
+                cached = _NETWORKS[key] = load_export(net, checkpoint, checkpoint_sha256, threads, int8=int8)
         return cached
     except Exception as e:  # noqa: BLE001  never a silent wrong export: say it, run the reference
         warn_once(f"export-failed:{checkpoint}", f"ONNX export of {checkpoint} failed "
@@ -259,5 +344,20 @@ def network_for(backend: str, net, checkpoint: Path, checkpoint_sha256: str, thr
         return net
 
 
-__all__ = ["BACKENDS", "EXPORT_CHECK_ATOL", "ExportKey", "StaleExport", "build_export", "cache_root", "export_key",
-           "file_sha256", "load_export", "network_for", "onnxruntime_available", "read_manifest", "warn_once"]
+__all__ = [
+    "BACKENDS",
+    "EXPORT_CHECK_ATOL",
+    "INT8_CHECK_AGREEMENT",
+    "ExportKey",
+    "StaleExport",
+    "build_export",
+    "cache_root",
+    "calibration_batches",
+    "export_key",
+    "file_sha256",
+    "load_export",
+    "network_for",
+    "onnxruntime_available",
+    "read_manifest",
+    "warn_once",
+]

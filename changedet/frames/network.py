@@ -50,7 +50,7 @@ from models.bev import DEFAULT_GRID, NUM_POINTS, nearest_first, rasterize, resam
 
 DEFAULT_CHECKPOINT = ROOT / "models" / "weights" / "priormaskmap_tiny.pt"
 FRAME_SOURCES = ("model", "oracle")
-INFER_BACKENDS = BACKENDS  # "torch" (the reference) and "onnx" (changedet.frames.fast_infer)
+INFER_BACKENDS = BACKENDS  # "torch" (the reference), "onnx" and "onnx-int8" (changedet.frames.fast_infer)
 
 
 class FrameSourceError(RuntimeError):
@@ -68,7 +68,8 @@ class InferConfig:
     num_points: int = NUM_POINTS  # points per prior vector fed to the network (20)
     torch_threads: int | None = None  # intra-op threads of the network (torch, or the ONNX Runtime session of
     #                                   backend "onnx"); None leaves the runtime's default
-    backend: str = "torch"  # one of INFER_BACKENDS: "torch" (the reference) or "onnx" (changedet.frames.fast_infer)
+    backend: str = "torch"  # one of INFER_BACKENDS: "torch" (the reference), "onnx" or "onnx-int8"
+    #                         (changedet.frames.fast_infer; CPU only)
     region_margin_m: float = 500.0  # a pose farther than this outside the prior map's bbox is a bad log
     coverage_gap_cells: int = 1  # a cell between lidar returns up to 2 x this many cells apart counts as observed
     #                              (`sensor_coverage`): the network reads the neighbourhood, not the one 0.3 m cell
