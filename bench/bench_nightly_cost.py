@@ -1,12 +1,14 @@
 """Benchmark: the cost of the nightly `process` step, PriorMaskMap on the torch reference against the ONNX
-fast path (`InferConfig.backend`), both in the same run (issue 31).
+fast paths (`InferConfig.backend` "onnx" and "onnx-int8"), all in the same run (issue 31).
 
     .venv/bin/python -m bench.bench_nightly_cost [--map PATH] [--drives 6] [--seconds 30] [--changes 2]
-        [--threads 1,2] [--repeats 3] [--batch 16] [--net-batches 4] [--seed 0] [--json OUT] [--smoke]
+        [--threads 1,2] [--repeats 3] [--batch 16] [--net-batches 4] [--seed 0]
+        [--backends torch,onnx,onnx-int8] [--json OUT] [--smoke]
 
 A scenario like `changedet bench changes` (the map imported into a temporary store, `--changes` real-world
 changes, `--drives` simulated drive logs of `--seconds` at 2 Hz; the map defaults to the Lanelet2
-mapping_example of the shared data, else the procedural world). Then, per backend ("torch", "onnx"):
+mapping_example of the shared data, else the procedural world). Then, per backend (`--backends`, the
+reference first):
 
   * end to end: `changedet.evidence.process.process_log` over every log (read, prior windows, network, cells,
     local map, vector evidence), with the network on the first `--threads` value. Reported as frames per
@@ -14,11 +16,12 @@ mapping_example of the shared data, else the procedural world). Then, per backen
   * network only: `--net-batches` batches of `--batch` frames from the logs (sensor and prior inputs built
     once), one forward pass each, for every thread count of `--threads`: frames/s and frames/s per thread.
 
-Backends alternate inside every repeat (their order flips from one repeat to the next), so load changes hit
-both alike; it prints medians over repeats and the ratio onnx / torch (the median of the per-repeat ratios).
-The ONNX export is built (or read from the cache) before any timing, and its build time is reported. As an
-equality check on the bench's own frames it reports the PACE argmax agreement and the largest beta difference
-between the two backends, and whether every log's evidence covers the same tiles.
+Backends alternate inside every repeat (their order rotates from one repeat to the next), so load changes hit
+all alike; it prints medians over repeats and each backend's speed-up over the reference (the median of the
+per-repeat ratios). The ONNX exports are built (or read from the cache) before any timing, and their build
+times are reported. As an equality check on the bench's own frames it reports each backend's PACE argmax
+agreement and largest beta difference with the reference, and whether every log's evidence covers the same
+tiles.
 `--smoke` is a 2-frame run that only checks that the harness works (its numbers mean nothing).
 """
 
@@ -38,14 +41,14 @@ import torch
 from changedet.bench.changes import import_sources
 from changedet.evidence.process import process_log
 from changedet.frames.logs import list_logs, read_log
-from changedet.frames.network import InferConfig, ModelFrameSource, prior_inputs
+from changedet.frames.network import INFER_BACKENDS, InferConfig, ModelFrameSource, prior_inputs
 from changedet.frames.snapshot import PriorSnapshot
 from changedet.paths import shared_data_dir
 from changedet.synth.drives import DriveConfig
 from changedet.synth.simulate import SimulateConfig, simulate
 from mapstore.store import MapStore
 
-BACKENDS = ("torch", "onnx")
+BACKENDS = ("torch", "onnx", "onnx-int8")  # the first is the reference the others are compared with
 REGION = "bench"
 LANELET2_MAP = Path("lanelet2") / "mapping_example.osm"  # the issue's scenario map, under the shared data
 FALLBACK_MAP = "procedural"
@@ -62,6 +65,7 @@ class CostConfig:
     batch: int = 16  # = InferConfig.batch_size
     net_batches: int = 4  # batches of the network-only measurement
     seed: int = 0
+    backends: tuple[str, ...] = BACKENDS
 
 
 SMOKE = CostConfig(drives=1, seconds=1.0, changes=1, threads=(1,), repeats=1, batch=2, net_batches=1)
@@ -97,30 +101,33 @@ def _timed(fn) -> tuple[float, float]:
     return time.perf_counter() - w, time.process_time() - c
 
 
-def _orders(repeats: int) -> list[tuple[str, ...]]:
-    return [BACKENDS if r % 2 == 0 else BACKENDS[::-1] for r in range(repeats)]
+def _orders(backends: tuple[str, ...], repeats: int) -> list[tuple[str, ...]]:
+    """The backends' order per repeat: rotated by one each repeat, so none always runs first."""
+    return [backends[r % len(backends):] + backends[: r % len(backends)] for r in range(repeats)]
 
 
 def end_to_end(snap: PriorSnapshot, logs: list[Path], cfg: CostConfig) -> dict:
     """process_log over every log per backend, interleaved; frames per core-second and per wall second."""
     t = cfg.threads[0]
-    sources = {b: _source(b, t, cfg.batch) for b in BACKENDS}
+    sources = {b: _source(b, t, cfg.batch) for b in cfg.backends}
     frames = sum(len(read_log(p)) for p in logs)
-    runs: dict[str, list[tuple[float, float]]] = {b: [] for b in BACKENDS}
+    runs: dict[str, list[tuple[float, float]]] = {b: [] for b in cfg.backends}
     evidence: dict[str, list] = {}
-    for order in _orders(cfg.repeats):
+    for order in _orders(cfg.backends, cfg.repeats):
         for b in order:
             out: list = []
             runs[b].append(_timed(lambda b=b, out=out: out.extend(process_log(snap, p, sources[b]) for p in logs)))
             evidence[b] = out
     res: dict = {"frames": frames, "threads": t}
-    for b in BACKENDS:
+    ref = cfg.backends[0]
+    for b in cfg.backends:
         res[b] = {"frames_per_core_s": statistics.median(frames / c for _, c in runs[b]),
                   "frames_per_wall_s": statistics.median(frames / w for w, _ in runs[b]),
                   "wall_s": [round(w, 3) for w, _ in runs[b]], "cpu_s": [round(c, 3) for _, c in runs[b]]}
-    res["ratio_core_s"] = statistics.median(tc / oc for (_, tc), (_, oc) in zip(runs["torch"], runs["onnx"]))
-    res["same_tiles_every_log"] = all(np.array_equal(a.tile_ids, o.tile_ids)
-                                      for a, o in zip(evidence["torch"], evidence["onnx"]))
+        if b != ref:  # speed-up in core-seconds: the median of the per-repeat ratios
+            res[b]["ratio_core_s"] = statistics.median(rc / bc for (_, rc), (_, bc) in zip(runs[ref], runs[b]))
+            res[b]["same_tiles_every_log"] = all(np.array_equal(a.tile_ids, o.tile_ids)
+                                                 for a, o in zip(evidence[ref], evidence[b]))
     return res
 
 
@@ -146,26 +153,28 @@ def network_only(snap: PriorSnapshot, logs: list[Path], cfg: CostConfig) -> dict
     res: dict = {"frames": n, "batch": cfg.batch}
     for t in cfg.threads:
         torch.set_num_threads(t)
-        nets = {b: _source(b, t, cfg.batch).network() for b in BACKENDS}
+        nets = {b: _source(b, t, cfg.batch).network() for b in cfg.backends}
         outs = {}
 
         def run(b: str, nets=nets, outs=outs) -> None:
             with torch.inference_mode():
                 outs[b] = [nets[b](x) for x in batches]
 
-        for b in BACKENDS:  # warm-up: first-call allocations, ORT's first-run optimisation
+        for b in cfg.backends:  # warm-up: first-call allocations, ORT's first-run optimisation
             run(b)
-        times: dict[str, list[float]] = {b: [] for b in BACKENDS}
-        for order in _orders(cfg.repeats):
+        times: dict[str, list[float]] = {b: [] for b in cfg.backends}
+        for order in _orders(cfg.backends, cfg.repeats):
             for b in order:
                 times[b].append(_timed(lambda b=b: run(b))[0])
         row = {b: {"frames_per_s": n / statistics.median(times[b]),
-                   "frames_per_s_per_thread": n / statistics.median(times[b]) / t} for b in BACKENDS}
-        row["ratio"] = statistics.median(a / o for a, o in zip(times["torch"], times["onnx"]))
-        ref, fast = outs["torch"], outs["onnx"]
-        row["pace_argmax_agreement"] = float(np.mean([(r["pace_logits"].argmax(1) == f["pace_logits"].argmax(1))
-                                                      .float().mean().item() for r, f in zip(ref, fast)]))
-        row["beta_max_abs_diff"] = max(float((r["beta"] - f["beta"]).abs().max()) for r, f in zip(ref, fast))
+                   "frames_per_s_per_thread": n / statistics.median(times[b]) / t} for b in cfg.backends}
+        ref = cfg.backends[0]
+        for b in cfg.backends[1:]:
+            row[b]["ratio"] = statistics.median(r / o for r, o in zip(times[ref], times[b]))
+            pairs = list(zip(outs[ref], outs[b]))
+            row[b]["pace_argmax_agreement"] = float(np.mean([(r["pace_logits"].argmax(1) == f["pace_logits"].argmax(1))
+                                                             .float().mean().item() for r, f in pairs]))
+            row[b]["beta_max_abs_diff"] = max(float((r["beta"] - f["beta"]).abs().max()) for r, f in pairs)
         res[f"threads_{t}"] = row
     return res
 
@@ -177,10 +186,11 @@ def bench(cfg: CostConfig) -> dict:
         res: dict = {"map": source, "logs": len(logs), "scenario_s": round(time.perf_counter() - t, 2),
                      "config": {k: v for k, v in vars(cfg).items()}}
         torch.set_num_threads(cfg.threads[0])
-        for t_ in cfg.threads:  # the ONNX export (built at first use or read from the cache), before any timing
-            t = time.perf_counter()
-            _source("onnx", t_, cfg.batch).network()
-            res.setdefault("export_or_cache_s", {})[t_] = round(time.perf_counter() - t, 2)
+        for b in cfg.backends[1:]:  # the exports (built at first use or read from the cache), before any timing
+            for t_ in cfg.threads:
+                t = time.perf_counter()
+                _source(b, t_, cfg.batch).network()
+                res.setdefault("export_or_cache_s", {})[f"{b}, {t_} thread(s)"] = round(time.perf_counter() - t, 2)
         res["end_to_end"] = end_to_end(snap, logs, cfg)
         res["network"] = network_only(snap, logs, cfg)
     return res
@@ -190,21 +200,25 @@ def _print(res: dict) -> None:
     e = res["end_to_end"]
     print(f"map {res['map']}: {res['logs']} logs, {e['frames']} frames; network threads {e['threads']} end to end")
     print(f"export / cache load: {res['export_or_cache_s']} s")
+    backends = res["config"]["backends"]
+    ref = backends[0]
     print("end to end (process_log), medians:")
-    for b in BACKENDS:
-        print(f"  {b:5s} {e[b]['frames_per_core_s']:7.2f} frames/core-s  {e[b]['frames_per_wall_s']:7.2f} frames/wall-s")
-    print(f"  ratio onnx / torch (core-s) = {e['ratio_core_s']:.2f}; same tiles in every log: {e['same_tiles_every_log']}")
+    for b in backends:
+        extra = (f"  speed-up over {ref} {e[b]['ratio_core_s']:.2f}x, same tiles in every log: "
+                 f"{e[b]['same_tiles_every_log']}" if b != ref else "")
+        print(f"  {b:9s} {e[b]['frames_per_core_s']:7.2f} frames/core-s  {e[b]['frames_per_wall_s']:7.2f} frames/wall-s"
+              + extra)
     n = res["network"]
     print(f"network only, {n['frames']} frames in batches of {n['batch']}, medians:")
     for key, row in n.items():
         if not key.startswith("threads_"):
             continue
         t = key.removeprefix("threads_")
-        for b in BACKENDS:
-            print(f"  {t} thread(s) {b:5s} {row[b]['frames_per_s']:7.2f} frames/s  "
-                  f"{row[b]['frames_per_s_per_thread']:7.2f} frames/s per thread")
-        print(f"  {t} thread(s) ratio onnx / torch = {row['ratio']:.2f}; PACE argmax agreement "
-              f"{row['pace_argmax_agreement']:.5f}, beta max |diff| {row['beta_max_abs_diff']:.1e}")
+        for b in backends:
+            extra = (f"  speed-up {row[b]['ratio']:.2f}x, PACE argmax agreement {row[b]['pace_argmax_agreement']:.5f}, "
+                     f"beta max |diff| {row[b]['beta_max_abs_diff']:.1e}" if b != ref else "")
+            print(f"  {t} thread(s) {b:9s} {row[b]['frames_per_s']:7.2f} frames/s  "
+                  f"{row[b]['frames_per_s_per_thread']:7.2f} frames/s per thread" + extra)
 
 
 def main() -> None:
@@ -219,6 +233,8 @@ def main() -> None:
     ap.add_argument("--batch", type=int, default=d.batch)
     ap.add_argument("--net-batches", type=int, default=d.net_batches)
     ap.add_argument("--seed", type=int, default=d.seed)
+    ap.add_argument("--backends", default=",".join(d.backends),
+                    help="comma-separated InferConfig backends, the reference first")
     ap.add_argument("--json", type=Path, default=None, help="also write the results to this file")
     ap.add_argument("--smoke", action="store_true", help="2 frames, 1 repeat: checks the harness only")
     args = ap.parse_args()
@@ -226,10 +242,14 @@ def main() -> None:
         threads = tuple(int(t) for t in args.threads.split(","))
     except ValueError:
         ap.error(f"--threads must be comma-separated integers, got {args.threads!r}")
+    backends = tuple(args.backends.split(","))
+    if len(backends) < 2 or any(b not in INFER_BACKENDS for b in backends):
+        ap.error(f"--backends must name two or more of {', '.join(INFER_BACKENDS)}, got {args.backends!r}")
     cfg = CostConfig(map=args.map, drives=args.drives, seconds=args.seconds, changes=args.changes, threads=threads,
-                     repeats=args.repeats, batch=args.batch, net_batches=args.net_batches, seed=args.seed)
+                     repeats=args.repeats, batch=args.batch, net_batches=args.net_batches, seed=args.seed,
+                     backends=backends)
     if args.smoke:
-        cfg = replace(SMOKE, map=args.map, seed=args.seed)
+        cfg = replace(SMOKE, map=args.map, seed=args.seed, backends=backends)
     res = bench(cfg)
     _print(res)
     if args.json is not None:
