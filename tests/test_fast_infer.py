@@ -156,7 +156,7 @@ def test_the_frame_source_on_onnx_gives_the_reference_frames(sim_log):
     assert sum(len(r.vectors) for r in ref) > 0  # the vectors compared are not none at all
 
 
-def test_int8_agrees_with_torch_within_its_looser_tolerances(sim_log, monkeypatch):
+def test_int8_agrees_with_torch_within_its_looser_tolerances(shipped, sim_log, monkeypatch):
     """Backend "onnx-int8" (the dense graph's convolutions in int8, calibrated on training-town frames) on the
     same log: the PACE argmax on the issue's share of cells, beta and the vectors within looser tolerances."""
     monkeypatch.setattr(fast_infer, "INT8_CONFIG", Int8Config(calibration_frames=INT8_CALIBRATION_FRAMES))
@@ -175,6 +175,11 @@ def test_int8_agrees_with_torch_within_its_looser_tolerances(sim_log, monkeypatc
     folder = next(fast_infer.cache_root().iterdir())
     man = fast_infer.read_manifest(folder, fast_infer.export_key(fast_infer.file_sha256(DEFAULT_CHECKPOINT)))
     assert man["int8"]["split"] == "train" and fast_infer.DENSE_INT8_FILE in man["files"]
+    other = Int8Config(calibration_frames=INT8_CALIBRATION_FRAMES, method="minmax")  # another calibration:
+    with pytest.warns(RuntimeWarning, match="calibrated otherwise"):  # the cached int8 graph is not used
+        fast_infer.load_export(shipped, DEFAULT_CHECKPOINT, man["checkpoint_sha256"], 1, int8=other)
+    key = fast_infer.export_key(man["checkpoint_sha256"])
+    assert fast_infer.read_manifest(folder, key)["int8"] == other.record()
 
 
 def test_a_corrupt_cached_export_is_rebuilt(shipped):
