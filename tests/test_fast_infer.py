@@ -54,6 +54,7 @@ INT8_CALIBRATION_FRAMES = 16  # fewer than Int8Config's 64: a fast test
 STAGED_ATOL = 1e-6  # the torch stages are the model's own modules in the model's order
 FRAMES = 4  # frames of the synthetic batch
 PRIOR_SLOTS = 70  # = InferConfig.prior_capacity: two chunks of the network's N = 35
+SHORT_CAPACITY = 50  # a capacity that is not a multiple of N: a last chunk of 15
 REGION = "proc"
 SIM = SimulateConfig(n_changes=1, n_drives=1, nights=1, seed=3, changed_share=0.5,
                      mix=ChangeMix({"delete_crosswalk": 1.0}), drive=DriveConfig(duration_s=3.0))
@@ -180,6 +181,21 @@ def test_int8_agrees_with_torch_within_its_looser_tolerances(shipped, sim_log, m
         fast_infer.load_export(shipped, DEFAULT_CHECKPOINT, man["checkpoint_sha256"], 1, int8=other)
     key = fast_infer.export_key(man["checkpoint_sha256"])
     assert fast_infer.read_manifest(folder, key)["int8"] == other.record()
+
+
+def test_a_short_last_chunk_gets_its_own_decode_graph(shipped):
+    """prior_capacity 50 = 35 + 15: the second chunk's decoder pass runs on a graph for 15 instances."""
+    batch = {k: (v[:, :SHORT_CAPACITY] if k.startswith("prior_") and k != "prior_raster" else v)
+             for k, v in _batch(shipped, 2).items()}
+    fast = _onnx(shipped)
+    with torch.inference_mode():
+        ref, out = shipped(batch), fast(batch)
+    assert ref["pred_logits"].shape == out["pred_logits"].shape
+    assert (ref["pred_pts"] - out["pred_pts"]).abs().max() <= PTS_ATOL
+    folder = fast_infer.cache_root() / fast_infer.export_key(fast_infer.file_sha256(DEFAULT_CHECKPOINT)).dirname
+    n_last = SHORT_CAPACITY - shipped.cfg.num_prior_instances
+    assert fast_infer.decode_file(n_last) in fast_infer.read_manifest(
+        folder, fast_infer.export_key(fast_infer.file_sha256(DEFAULT_CHECKPOINT)))["files"]
 
 
 def test_a_corrupt_cached_export_is_rebuilt(shipped):

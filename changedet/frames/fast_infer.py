@@ -185,12 +185,35 @@ def build_export(net, checkpoint: Path, key: ExportKey, root: Path, threads: int
         _check_against_torch(net, dense, decode, n)
         _write_manifest(tmp, key, checkpoint)
         if final.exists():
-            shutil.rmtree(final, ignore_errors=True)
+            try:  # another process built it meanwhile: keep that one
+                read_manifest(final, key)
+                shutil.rmtree(tmp, ignore_errors=True)
+                return final
+            except StaleExport:
+                shutil.rmtree(final, ignore_errors=True)
         os.replace(tmp, final)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     return final
+
+
+def _check_decode(net, decode, n_prior: int) -> None:
+    """A fresh decode graph for chunks of n_prior against the torch decode stage (StaleExport when they differ)."""
+    import torch
+
+    from models.onnx_export import DecodeStage, DenseStage, probe_batch
+
+    b = probe_batch(net, n_prior)
+    with torch.inference_mode():
+        _, _, ctx, keep = DenseStage(net).eval()(b["sensor"], b["prior_raster"])
+        rt, rp = net.dpqg.raster_tokens(b["prior_raster"], keep)
+        args = (ctx, keep, rt, rp, b["prior_pts"], b["prior_cls"], b["prior_valid"])
+        ref = DecodeStage(net).eval()(*args)
+    for r, o in zip(ref, decode(*args)):
+        err = float((r - o).abs().max())
+        if not err <= EXPORT_CHECK_ATOL:
+            raise StaleExport(f"fresh ONNX decode graph (N={n_prior}) differs from torch by {err:.3g}")
 
 
 def _add_decode(net, folder: Path, key: ExportKey, checkpoint: Path, n_prior: int, threads: int | None):
@@ -201,8 +224,12 @@ def _add_decode(net, folder: Path, key: ExportKey, checkpoint: Path, n_prior: in
         path = folder / decode_file(n_prior)
         if not path.is_file():
             tmp = folder / (decode_file(n_prior) + ".tmp")
-            export_decode(net, tmp, n_prior)
-            os.replace(tmp, path)
+            try:
+                export_decode(net, tmp, n_prior)
+                _check_decode(net, OrtStage(ort_session(tmp, threads), DECODE_INPUTS), n_prior)
+                os.replace(tmp, path)
+            finally:
+                tmp.unlink(missing_ok=True)
             _write_manifest(folder, key, checkpoint)
     return OrtStage(ort_session(path, threads), DECODE_INPUTS)
 
@@ -304,6 +331,7 @@ def load_export(net, checkpoint: Path, checkpoint_sha256: str, threads: int | No
         except Exception as e:  # noqa: BLE001  a stale hash, a file ONNX Runtime cannot load: rebuild, say so
             warnings.warn(f"cached ONNX export {folder} is unusable ({str(e).splitlines()[0]}); rebuilding it",
                           RuntimeWarning, stacklevel=2)
+            shutil.rmtree(folder, ignore_errors=True)  # never used again, whoever reads the cache next
             sessions = None
     if sessions is None or n not in sessions:
         folder = build_export(net, checkpoint, key, root, threads)
