@@ -16,8 +16,8 @@ Before a cached export is used, the manifest must name this checkpoint and versi
 to its recorded sum and load in ONNX Runtime; anything else (a stale, truncated or edited export) is removed
 and rebuilt, with a warning. A fresh export is checked against the torch stages on a probe batch
 (`EXPORT_CHECK_ATOL`) before it is kept; a fresh int8 graph against torch's PACE argmax on its calibration
-frames (`INT8_CHECK_AGREEMENT`), its calibration recorded in the manifest. Where onnxruntime is not installed, or the export cannot be built, the
-torch forward runs and a warning says so once per process.
+frames (`INT8_CHECK_AGREEMENT`), its calibration recorded in the manifest. Where onnxruntime is not installed,
+or the export cannot be built, the torch forward runs and a warning says so once per process.
 """
 
 from __future__ import annotations
@@ -223,7 +223,7 @@ def _add_decode(net, folder: Path, key: ExportKey, checkpoint: Path, n_prior: in
     with _LOCK:
         path = folder / decode_file(n_prior)
         if not path.is_file():
-            tmp = folder / (decode_file(n_prior) + ".tmp")
+            tmp = folder / f"{decode_file(n_prior)}.{os.getpid()}.tmp"  # one per process (threads hold _LOCK)
             try:
                 export_decode(net, tmp, n_prior)
                 _check_decode(net, OrtStage(ort_session(tmp, threads), DECODE_INPUTS), n_prior)
@@ -288,7 +288,7 @@ def _int8_dense(net, folder: Path, key: ExportKey, checkpoint: Path, threads: in
     elif DENSE_INT8_FILE in man["files"]:
         warnings.warn(f"cached int8 graph {path} was calibrated otherwise; rebuilding it", RuntimeWarning, stacklevel=2)
     calibration = calibration_batches(cfg)
-    tmp = folder / (DENSE_INT8_FILE + ".tmp")
+    tmp = folder / f"{DENSE_INT8_FILE}.{os.getpid()}.{threading.get_ident()}.tmp"  # one per builder
     try:
         quantize_dense(folder / DENSE_FILE, tmp, calibration, cfg)
         stage = OrtStage(ort_session(tmp, threads), DENSE_INPUTS)
