@@ -13,8 +13,8 @@ observations; only PGMapNet reads it):
   sensor frame from the log; frames batched through the network; outputs are the PACE
   probabilities (softmax of `pace_logits`), the refined mask beta and the scored vectors
   (`models.priormaskmap.postprocess`, ego metres) above `score_threshold`. `InferConfig.backend` "onnx"
-  runs the same network as a cached ONNX export through ONNX Runtime (`changedet.frames.fast_infer`);
-  "torch", the default, is the reference.
+  (or "onnx-int8") runs the same network as a cached ONNX export through ONNX Runtime
+  (`changedet.frames.fast_infer`); "torch", the default, is the reference.
 * `PGFrameSource(pg_checkpoint)` (`changedet.frames.pg_source`) - the same PriorMaskMap for PACE and beta (the
   decisions), PGMapNet for the vectors (the patches). `make_source("model", "pgmapnet")` or
   `"pgmapnet:PATH"` selects it: what `changedet run --model pgmapnet[:PATH]` passes through the flow.
@@ -228,15 +228,15 @@ class ModelFrameSource:
 
     def network(self):
         """What `frames` runs on a batch dict: the torch network ("torch"), or its cached ONNX export
-        (`InferConfig.backend` "onnx", CPU only; `changedet.frames.fast_infer.network_for`)."""
+        (`InferConfig.backend` "onnx" / "onnx-int8", CPU only; `changedet.frames.fast_infer.network_for`)."""
         model, _ = self._model()
         backend = self.config.backend
         if backend != "torch" and self.device != "cpu":
             warn_once(f"device:{self.device}", f"inference backend {backend!r} runs on the CPU only: "
                                                f"PriorMaskMap runs on torch on {self.device}")
             backend = "torch"
-        key = str(self.checkpoint.resolve())
-        return network_for(backend, model, self.checkpoint, _MODEL_SHA[key], self.config.torch_threads)
+        digest = _MODEL_SHA.get(str(self.checkpoint.resolve())) or file_sha256(self.checkpoint)
+        return network_for(backend, model, self.checkpoint, digest, self.config.torch_threads)
 
     def __getstate__(self) -> dict:  # the network itself is not shipped to workers: they load the file
         return {"checkpoint": str(self.checkpoint), "config": self.config, "device": self.device}
