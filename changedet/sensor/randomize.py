@@ -4,7 +4,7 @@ A network trained on one sensor setting learns that setting (issue 28: dense, ne
 ground, one intensity scale, paint always there) and fails on a real lidar. Each training frame draws
 its own: raw intensity scale (removed again by the shared normalisation, so the network learns the
 normalised picture), paint contrast and whether the paint shows at all, clutter density, sweeps per frame,
-ring radii, ground-height error. The ranges bracket what the shared real sweeps show (AV2 PIT: one sweep
+ring radii, ground-height error, and whether the kerb shows as a height step. The ranges bracket what the shared real sweeps show (AV2 PIT: one sweep
 per frame in the shared logs, paint visible in adcf7d18 and not in 7fab2350).
 """
 
@@ -28,6 +28,11 @@ class SensorRandomization:
     ring_scale: tuple[float, float] = (0.93, 1.07)  # all ring radii scaled: sensor height and pitch
     ring_drop: float = 0.15  # each ring missing with this probability (blocked beams, dark ground)
     ground_error_std_m: tuple[float, float] = (0.0, 0.08)
+    # kerbs that do not show in the height channel: the real adapter measures height against the log's ground
+    # surface raster, which follows the sidewalk, and parked cars hide the kerb face; on the choice log's
+    # sweeps 1-4 % of the observed cells within 1.5 m of a map boundary are a 0.08-0.3 m step (synthetic: 14-21 %)
+    p_no_kerb: float = 0.5
+    kerb_height_m: tuple[float, float] = (0.08, 0.18)  # the other frames' kerb (US / EU 0.10-0.18 m)
 
 
 def draw_sensor(rng: np.random.Generator, base: SensorConfig = SensorConfig(),
@@ -48,7 +53,8 @@ def draw_sensor(rng: np.random.Generator, base: SensorConfig = SensorConfig(),
         vehicles_mean=base.vehicles_mean * c,
         sweeps_per_frame=int(rng.integers(rnd.sweeps[0], rnd.sweeps[1] + 1)),
         ring_radii_m=tuple(round(float(r), 2) for r in kept),
-        ground_error_std_m=float(rng.uniform(*rnd.ground_error_std_m)))
+        ground_error_std_m=float(rng.uniform(*rnd.ground_error_std_m)),
+        curb_height_m=0.0 if rng.random() < rnd.p_no_kerb else float(rng.uniform(*rnd.kerb_height_m)))
 
 
 def paint_seen(cfg: SensorConfig) -> bool:
