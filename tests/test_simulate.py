@@ -23,6 +23,8 @@ from changedet.synth.simulate import (
 from mapstore.store import MapStore
 from mapstore.window import WindowIndex
 
+GROUND_BAND_M = 0.3  # |height above ground| below this: a ground return
+
 
 def _main(monkeypatch, capsys, *args) -> tuple[int, str, str]:
     monkeypatch.setattr(sys, "argv", ["changedet", *map(str, args)])
@@ -99,6 +101,7 @@ def test_sensor_frames_show_the_true_world_not_the_prior(flow_world):
         for i in range(len(log)):
             pose = gt.true_poses.pose(i)
             f, obs = log.frame(i), log.observed_mask(i)
+            obs = obs & (np.abs(f[1]) < GROUND_BAND_M)  # ground returns: not the cars and walls around the road
             true_any = rasterize([(c, p) for c, p, _ in gt.vectors[i]], thickness=3).any(0)
             g = rasterize([(v.cls, v.pts) for v in gone_index.query(*pose)], fill_crossings=True).any(0)
             g &= obs & ~true_any  # where the zebra was, away from any true line
