@@ -20,7 +20,6 @@ from changedet.sensor.av2 import LIDAR_DIR, GroundRaster, av2_frame, sweep_times
 from changedet.sensor.poses import read_av2_pose_table
 from changedet.sensor.stats import StatsConfig, frame_stats, ground_ring_radii
 from changedet.sensor.synthetic import SensorConfig, dashed_flags, render_frame
-from models.bev import DEFAULT_GRID
 
 ERRONEOUS = 1  # models.pace channel order: reliable, erroneous, empty
 
@@ -93,25 +92,35 @@ def moved(vectors: list, shift_m: float) -> list[tuple[int, np.ndarray]]:
     return [(int(v.cls), np.asarray(v.pts, np.float64) + np.array([0.0, shift_m])) for v in vectors]
 
 
-def pace_shares(model, frame: np.ndarray, vectors: list, cfg: RealismConfig = RealismConfig()) -> dict[float, float]:
-    """{shift: erroneous share of the observed prior cells} for one (3, H, W) frame, PACE argmax."""
+def _pace_probs(model, frame: np.ndarray, vectors: list, shift_m: float) -> tuple[np.ndarray, np.ndarray]:
+    """PACE on one (3, H, W) frame with the prior moved `shift_m`: ((3, H, W) probabilities, (3, H, W) prior
+    raster), the prior made as the flow's frame source makes it (`changedet.frames.network.prior_inputs`)."""
     import torch
 
-    from changedet.frames.network import InferConfig, prior_inputs, sensor_coverage
+    from changedet.frames.network import InferConfig, prior_inputs
+    from mapstore.window import EgoVector
+
+    vec = [EgoVector(c, p, v.element_id) for (c, p), v in zip(moved(vectors, shift_m), vectors)]
+    pi = prior_inputs(vec, InferConfig())
+    batch = {"sensor": torch.from_numpy(frame[None].astype(np.float32))}
+    for k in ("prior_pts", "prior_cls", "prior_valid", "prior_raster"):
+        batch[k] = torch.from_numpy(pi[k][None])
+    with torch.inference_mode():
+        probs = model(batch)["pace_logits"].softmax(dim=1)[0].numpy()
+    return probs, pi["prior_raster"]
+
+
+def pace_shares(model, frame: np.ndarray, vectors: list, cfg: RealismConfig = RealismConfig()) -> dict[float, float]:
+    """{shift: erroneous share of the observed prior cells} for one (3, H, W) frame, PACE argmax."""
+    from changedet.frames.network import sensor_coverage
     from changedet.sensor.channels import observed_mask
 
     cover = sensor_coverage(observed_mask(frame), cfg.coverage_gap_cells)
     out = {}
     for d in cfg.shifts_m:
-        vec = [type("V", (), {"cls": c, "pts": p})() for c, p in moved(vectors, d)]
-        pi = prior_inputs(vec, InferConfig())
-        batch = {"sensor": torch.from_numpy(frame[None].astype(np.float32))}
-        for k in ("prior_pts", "prior_cls", "prior_valid", "prior_raster"):
-            batch[k] = torch.from_numpy(pi[k][None])
-        with torch.inference_mode():
-            logits = model(batch)["pace_logits"][0]
-        cells = pi["prior_raster"].any(axis=0) & cover
-        out[d] = float((logits.argmax(dim=0).numpy()[cells] == ERRONEOUS).mean()) if cells.any() else float("nan")
+        probs, raster = _pace_probs(model, frame, vectors, d)
+        cells = raster.any(axis=0) & cover
+        out[d] = float((probs.argmax(axis=0)[cells] == ERRONEOUS).mean()) if cells.any() else float("nan")
     return out
 
 
@@ -119,27 +128,16 @@ def picture(pair: SweepPair, model, path: Path, cfg: RealismConfig = RealismConf
     """One PNG per sweep: rows real / synthetic; columns intensity, height, density, the prior, and PACE's
     P(erroneous) with the correct prior and with it moved 1.2 m (or the largest shift)."""
     import cv2
-    import torch
-
-    from changedet.frames.network import InferConfig, prior_inputs
-    from models.bev import rasterize
 
     shift = 1.2 if 1.2 in cfg.shifts_m else max(cfg.shifts_m)
     rows = []
     for frame in (pair.real, pair.synthetic[0]):
         tiles = [np.clip(frame[0] / 0.4, 0, 1), np.clip(frame[1] / 2.0, 0, 1), frame[2]]
         for d in (0.0, shift):
-            prior = moved(pair.vectors, d)
-            vec = [type("V", (), {"cls": c, "pts": p})() for c, p in prior]
-            pi = prior_inputs(vec, InferConfig())
-            batch = {"sensor": torch.from_numpy(frame[None].astype(np.float32))}
-            for k in ("prior_pts", "prior_cls", "prior_valid", "prior_raster"):
-                batch[k] = torch.from_numpy(pi[k][None])
-            with torch.inference_mode():
-                p_err = model(batch)["pace_logits"].softmax(dim=1)[0, ERRONEOUS].numpy()
+            probs, raster = _pace_probs(model, frame, pair.vectors, d)
             if d == 0.0:
-                tiles.append(rasterize(prior, DEFAULT_GRID).any(axis=0).astype(np.float32))
-            tiles.append(p_err)
+                tiles.append(raster.any(axis=0).astype(np.float32))
+            tiles.append(probs[ERRONEOUS])
         rows.append(np.concatenate([np.pad(t, 2, constant_values=0.5) for t in tiles], axis=1))
     img = (np.clip(np.concatenate(rows, axis=0), 0, 1) * 255).astype(np.uint8)
     img = cv2.resize(img, None, fx=2, fy=2, interpolation=cv2.INTER_NEAREST)

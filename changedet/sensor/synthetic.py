@@ -680,8 +680,7 @@ def render_frame(
     np.clip(height, *cfg.height_clip_m, out=out[CH_HEIGHT])
     out[:2] *= seen
     out[CH_DENSITY] = np.log1p(count) * np.float32(1.0 / math.log1p(cfg.density_full_count))
-    normalise_intensity(out, norm)  # ... removed by the rule the real adapter applies
-    out[CH_INTENSITY] *= seen
+    normalise_intensity(out, norm)  # ... removed by the rule the real adapter applies (unseen cells stay 0)
     return out
 
 
