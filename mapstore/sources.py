@@ -78,12 +78,14 @@ def detect_format(source: str | Path, cfg: SourceConfig = SourceConfig()) -> str
 
 
 def read_source(source: str | Path, region: str | None = None, fmt: str | None = None,
-                geojson_region: Region | None = None) -> ImportResult:
+                geojson_region: Region | None = None, lenient: bool = False) -> ImportResult:
     """The importer's result for a map source (`fmt` None: `detect_format`) in a region named `region` (None: the
     importer's own name for it, e.g. the AV2 city or ``opendrive_<stem>``).
 
     A GeoJSON file has no metric frame: pass `geojson_region` (the caller picks it, e.g. the stored region or a
-    UTM frame at the data's centroid). Raises ValueError / ImportFormatError / FileNotFoundError naming the file."""
+    UTM frame at the data's centroid). `lenient`: an OpenDRIVE network's links to roads, junctions or lanes it lacks
+    are dropped with a warning in the result instead of refused. Raises ValueError / ImportFormatError /
+    FileNotFoundError naming the file."""
     fmt = detect_format(source) if fmt is None else fmt
     if fmt not in MAP_FORMATS:
         raise ValueError(f"unknown map format {fmt!r}; expected one of {', '.join(MAP_FORMATS)}")
@@ -101,9 +103,9 @@ def read_source(source: str | Path, region: str | None = None, fmt: str | None =
 
         return read_osm_sd(text) if region is None else read_osm_sd(text, region)
     if fmt == "opendrive":
-        from mapstore.importers.opendrive import read_opendrive
+        from mapstore.importers.opendrive import OpenDriveConfig, read_opendrive
 
-        return read_opendrive(text, region)
+        return read_opendrive(text, region, OpenDriveConfig(lenient=lenient))
     from mapstore.geojson_io import read_geojson
 
     if geojson_region is None:

@@ -7,7 +7,7 @@ from typing import Optional
 
 import typer
 
-from changedet.cli.app import _floats4, _table_text, app, echo_json, fail, usage
+from changedet.cli.app import _floats4, _table_text, app, echo_json, fail, usage, warn
 
 # ---- map store: init / import / export (issue 2) ----
 
@@ -17,13 +17,13 @@ EXPORT_FORMATS = ("geojson", "lanelet2")
 
 
 
-def _read_source(fmt: str, path: str, region: str, store, crs: Optional[str]):
+def _read_source(fmt: str, path: str, region: str, store, crs: Optional[str], lenient: bool = False):
     """The importer's result for `path` in format `fmt` (mapstore.sources, the reader every command uses); a GeoJSON
     file goes into the stored region, or with --crs into a new frame at its centroid."""
     from mapstore.sources import read_source
 
     if fmt != "geojson":
-        return read_source(path, region, fmt)
+        return read_source(path, region, fmt, lenient=lenient)
     from mapstore.crs import tmerc_region, utm_region_at
     from mapstore.geojson_io import geojson_centroid
 
@@ -87,6 +87,9 @@ def import_cmd(fmt: str = typer.Argument(..., metavar="FORMAT",
                region: str = typer.Option(..., "--region", help="Region to import into."),
                crs: Optional[str] = typer.Option(None, "--crs", help="GeoJSON into a NEW region: its frame, "
                                                  "utm or tmerc, with the origin at the data's centroid."),
+               lenient: bool = typer.Option(False, "--lenient", help="OpenDRIVE: import a network whose links "
+                                            "point at roads, junctions or lanes it lacks, dropping those links "
+                                            "(a warning counts them); without it such a file is refused."),
                as_json: bool = typer.Option(False, "--json", help="Machine-readable output.")) -> None:
     """Import a map into a region: a new delivery of its source becomes the region's base (a new version).
 
@@ -109,13 +112,15 @@ def import_cmd(fmt: str = typer.Argument(..., metavar="FORMAT",
         fail(f"unknown import format {fmt!r}; expected one of {', '.join(IMPORT_FORMATS)}")
     if crs is not None and crs not in NEW_REGION_FRAMES:
         fail(f"--crs must be one of {', '.join(NEW_REGION_FRAMES)}, got {crs!r}")
+    if lenient and fmt != "opendrive":
+        usage(f"--lenient applies to opendrive imports only, got format {fmt}")
     from rich.console import Console
 
     console = Console(stderr=True, quiet=as_json)
     try:
         with MapStore.open(db) as store:
             with console.status(f"reading {fmt} {path} ..."):
-                result = _read_source(fmt, path, region, store, crs)
+                result = _read_source(fmt, path, region, store, crs, lenient)
             existing = {r.name: r for r in store.regions()}.get(region)
             reprojected = existing is not None and existing != dataclasses.replace(result.region, name=region)
             if reprojected:
@@ -127,7 +132,10 @@ def import_cmd(fmt: str = typer.Argument(..., metavar="FORMAT",
         fail(f"the {fmt} importer is not available ({e})")
     except (ImportFormatError, StoreError, CRSError, FileNotFoundError) as e:
         fail(str(e))
-    info = rep.to_json() | {"format": fmt, "reprojected": reprojected, "store": totals}
+    for w in result.warnings:
+        warn(w)
+    info = rep.to_json() | {"format": fmt, "reprojected": reprojected, "store": totals,
+                            "warnings": list(result.warnings)}
     if as_json:
         echo_json(info)
         return

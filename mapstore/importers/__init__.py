@@ -23,6 +23,7 @@ class ImportResult:
     lanes: list[Lane] = field(default_factory=list)
     sd_roads: list[SDRoad] = field(default_factory=list)
     source: str = ""  # e.g. "av2:7fab2350"; recorded in map_versions.note
+    warnings: list[str] = field(default_factory=list)  # what the importer read past (one line each, naming the file)
 
 
 class ImportFormatError(ValueError):

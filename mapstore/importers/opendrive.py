@@ -63,7 +63,9 @@ centimetre-long connectors carry a reversed heading, so some linked lanes are me
 ``opendrive:<stem>:<road>:<section>:<lane>`` for lanes, ``...:<road>:<section>:e<lane>:<piece>`` for the
 border on the outer side of lane ``<lane>`` (``e0`` = the reference line), ``...:<road>:x<object id>`` for
 crossings. Malformed input (bad XML or gzip, no header, a road without planView, a non-numeric attribute,
-no drivable lane at all) raises ImportFormatError naming the file and the place (XML line, road id).
+no drivable lane at all) raises ImportFormatError naming the file and the place (XML line, road id). So do
+links that point at a road, junction or lane the file lacks (`missing_references`), naming their ids, unless
+``OpenDriveConfig.lenient``: then they are dropped, counted (``dropped_references``) and warned about.
 """
 
 from __future__ import annotations
@@ -94,6 +96,7 @@ from mapstore.importers.av2 import mark_attrs
 
 GZIP_MAGIC = b"\x1f\x8b"
 NORMAL_ROAD = "-1"  # road@junction of a road that is not a junction connector
+PREDECESSOR, SUCCESSOR = "predecessor", "successor"
 UNPAINTED = "none"
 # OpenDRIVE roadMark@type -> the AV2 LaneMarkType stem (mapstore.importers.av2.mark_attrs reads the name).
 MARK_STEMS: dict[str, str] = {
@@ -152,6 +155,12 @@ class OpenDriveConfig:
     # A lane narrower than this along its whole section does not exist (OpenDRIVE draws lanes that open or
     # close with zero width).
     min_lane_width_m: float = 0.01
+    # Links (road, junction, lane) that point at a road, junction or lane the file lacks: refused in one line
+    # naming them (False), or dropped and counted in the summary's ``dropped_references`` and in the result's
+    # warnings (True: `changedet import opendrive --lenient`).
+    lenient: bool = False
+    # How many missing references the one-line refusal names before "and N more".
+    max_named_references: int = 5
 
 
 # ------------------------------------------------------------------ small parsed records
@@ -226,6 +235,8 @@ class _Road:
     pred: tuple[str, str, str] | None  # (elementType, elementId, contactPoint)
     succ: tuple[str, str, str] | None
     lanes: list[_LaneOut] = field(default_factory=list)
+    section_lane_ids: list[frozenset[int]] = field(default_factory=list)  # every lane record per section
+    lane_links: list[tuple[int, int, str, int]] = field(default_factory=list)  # (section, lane, tag, target)
 
 
 @dataclass
@@ -240,6 +251,7 @@ class _Raw:
     probe_lines: list[LineString] = field(default_factory=list)  # their centrelines
     crossings: list[MapElement] = field(default_factory=list)
     junctions: dict[str, list[tuple[str, str, str, list[tuple[int, int]]]]] = field(default_factory=dict)
+    connection_ids: dict[str, list[str]] = field(default_factory=dict)  # junction id -> its connections' ids
     summary: Counter = field(default_factory=Counter)
 
 
@@ -592,6 +604,11 @@ def _read_road(path: Path, el: ET.Element, cfg: OpenDriveConfig, raw: _Raw) -> N
         rid, el.get("name") or "", junction, len(sections), road_link("predecessor"), road_link("successor")
     )
     raw.roads[rid] = road
+    for k, sec in enumerate(sections):
+        road.section_lane_ids.append(frozenset([0] + [ln.lane_id for ln in sec.left + sec.right]))
+        for ln in sec.left + sec.right:
+            road.lane_links += [(k, ln.lane_id, PREDECESSOR, t) for t in ln.pred]
+            road.lane_links += [(k, ln.lane_id, SUCCESSOR, t) for t in ln.succ]
     is_connector = junction != NORMAL_ROAD
     drivable = {t.lower() for t in cfg.drivable_types}
     crosswalk_lanes = {t.lower() for t in cfg.crosswalk_lane_types}
@@ -793,6 +810,7 @@ def _read_junction(path: Path, el: ET.Element, raw: _Raw) -> None:
             (c.get("incomingRoad", ""), c.get("connectingRoad", ""), c.get("contactPoint") or "start", links)
         )
     raw.junctions.setdefault(jid, []).extend(conns)
+    raw.connection_ids.setdefault(jid, []).extend(c.get("id", "?") for c in el.iter("connection"))
 
 
 def _stream(path: Path, cfg: OpenDriveConfig) -> _Raw:
@@ -1027,6 +1045,75 @@ def _lanes(raw: _Raw, pre: str) -> list[Lane]:
     return out
 
 
+# ------------------------------------------------------------------ links to what the file lacks
+
+
+def _contact_sections(road: _Road, contact: str) -> frozenset[int]:
+    """The lane ids a link with this contact point may name: the first section's (start), the last's (end), or
+    either end's when the link gives no contact point."""
+    secs = road.section_lane_ids
+    if not secs:
+        return frozenset()
+    if contact == "start":
+        return secs[0]
+    if contact == "end":
+        return secs[-1]
+    return secs[0] | secs[-1]
+
+
+def missing_references(raw: _Raw) -> list[str]:
+    """Every link of the network that points at a road, junction or lane the file does not have, as
+    ``road 12 successor -> road 99`` (in file order). Checked: road links (elementType road / junction), a
+    connector road's ``junction`` attribute, junction connections (incomingRoad, connectingRoad, laneLink
+    from / to) and lane links (the next / previous section of the same road, or at a road end the lanes at the
+    linked road's contact point; at a junction the junction's laneLinks decide, so lane links are not checked
+    there)."""
+    out: list[str] = []
+    roads, junctions = raw.roads, raw.junctions
+    for rid, road in roads.items():
+        if road.junction != NORMAL_ROAD and road.junction not in junctions:
+            out.append(f"road {rid} junction -> junction {road.junction}")
+        for tag, rl in ((PREDECESSOR, road.pred), (SUCCESSOR, road.succ)):
+            if rl is None:
+                continue
+            kind, eid = rl[0], rl[1]
+            if kind == "road" and eid not in roads:
+                out.append(f"road {rid} {tag} -> road {eid}")
+            elif kind == "junction" and eid not in junctions:
+                out.append(f"road {rid} {tag} -> junction {eid}")
+        for k, lane_id, tag, target in road.lane_links:
+            step = 1 if tag == SUCCESSOR else -1
+            if 0 <= k + step < road.n_sections:
+                other, ids = road, road.section_lane_ids[k + step]
+            else:
+                rl = road.succ if tag == SUCCESSOR else road.pred
+                if rl is None or rl[0] != "road" or rl[1] not in roads:
+                    continue  # no road beyond this end (or a junction, or a road already reported missing)
+                other = roads[rl[1]]
+                ids = _contact_sections(other, rl[2])
+            if target not in ids:
+                out.append(f"road {rid} lane {lane_id} {tag} -> lane {target} of road {other.rid}")
+    for jid, conns in junctions.items():
+        for cid, (inc, conn, contact, links) in zip(raw.connection_ids.get(jid, []), conns):
+            where = f"junction {jid} connection {cid}"
+            if inc not in roads:
+                out.append(f"{where} incomingRoad -> road {inc}")
+            if conn not in roads:
+                out.append(f"{where} connectingRoad -> road {conn}")
+            for f, t in links:
+                if inc in roads and f not in _contact_sections(roads[inc], ""):
+                    out.append(f"{where} laneLink from -> lane {f} of road {inc}")
+                if conn in roads and t not in _contact_sections(roads[conn], contact):
+                    out.append(f"{where} laneLink to -> lane {t} of road {conn}")
+    return out
+
+
+def _references_text(missing: list[str], cfg: OpenDriveConfig) -> str:
+    named = "; ".join(missing[: cfg.max_named_references])
+    more = len(missing) - cfg.max_named_references
+    return named + (f"; and {more} more" if more > 0 else "")
+
+
 # ------------------------------------------------------------------ entry points
 
 
@@ -1051,6 +1138,14 @@ def read_opendrive_with_summary(
     stem = source_stem(path)
     raw = _stream(path, cfg)
     region = _region(path, raw.header, region_name or f"opendrive_{stem}")
+    missing = missing_references(raw)
+    if missing and not cfg.lenient:
+        raise _fail(
+            path,
+            "links",
+            f"{len(missing)} link(s) point at roads, junctions or lanes the file lacks: "
+            f"{_references_text(missing, cfg)} (--lenient imports without them)",
+        )
     pre = f"opendrive:{stem}"
     lanes = _lanes(raw, pre)
     if not lanes:
@@ -1067,7 +1162,14 @@ def read_opendrive_with_summary(
         c.id = base if seen[base] == 1 else f"{base}#{seen[base]}"
     elements += raw.crossings
     summary = dict(raw.summary)
+    warnings = (
+        [f"{path}: dropped {len(missing)} link(s) to roads, junctions or lanes the file lacks: "
+         f"{_references_text(missing, cfg)}"]
+        if missing
+        else []
+    )
     summary |= {
+        "dropped_references": len(missing),
         "roads": len(raw.roads),
         "junction_roads": sum(r.junction != NORMAL_ROAD for r in raw.roads.values()),
         "lanes": len(lanes),
@@ -1076,7 +1178,7 @@ def read_opendrive_with_summary(
         "boundaries": sum(e.cls == BOUNDARY for e in elements),
         "ped_crossings": sum(e.cls == PED_CROSSING for e in elements),
     }
-    return ImportResult(region=region, elements=elements, lanes=lanes, source=pre), summary
+    return ImportResult(region=region, elements=elements, lanes=lanes, source=pre, warnings=warnings), summary
 
 
 def read_opendrive(
@@ -1087,4 +1189,4 @@ def read_opendrive(
     return read_opendrive_with_summary(path, region_name, config)[0]
 
 
-__all__ = ["OpenDriveConfig", "read_opendrive", "read_opendrive_with_summary", "source_stem"]
+__all__ = ["OpenDriveConfig", "missing_references", "read_opendrive", "read_opendrive_with_summary", "source_stem"]
