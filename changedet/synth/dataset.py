@@ -164,7 +164,9 @@ class BaseFrames:
         ]
 
     def to_npz(self, path: Path) -> None:
-        tmp = path.with_name(path.name + ".tmp.npz")
+        # per-process temporary name: two processes building the same shard at once (two benchmarks on a cold
+        # cache) must not rename each other's file away; the last rename wins, both shards are identical
+        tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp.npz")
         np.savez(tmp, **{k: v for k, v in asdict(self).items()})
         os.replace(tmp, path)  # atomic: an interrupted write leaves no half shard
 
