@@ -50,6 +50,7 @@ from changedet.patches.bootstrap import BootstrapConfig, bootstrap_tiles, bootst
 from changedet.patches.build import PatchConfig, build_patches, patch_config_for_source
 from changedet.patches.lifecycle import apply_patch, list_patches, patch_summary
 from changedet.patches.vet import VetConfig, vet_candidates
+from changedet.patches.vet_rules import region_vet_config
 from mapstore.geojson_io import export_geojson
 from mapstore.versioning import PatchConflict
 
@@ -347,7 +348,8 @@ def update_region(store, region: str, config: NightConfig = NightConfig(), new_l
     and `regions_to_update` sees the region undecided on the next night."""
     boot = store.is_bootstrap(region)  # no HD map but the fleet's: every well-observed tile is patched
     upd = RegionUpdate(region, store.current_version(region), store.current_version(region), new_logs, bootstrap=boot)
-    vet_cfg = bootstrap_vet(config.vet, config.bootstrap) if boot else config.vet
+    vet_cfg = region_vet_config(store, region, config.vet)  # the region's rule set, if it has one
+    vet_cfg = bootstrap_vet(vet_cfg, config.bootstrap) if boot else vet_cfg
     with store.transaction():
         if new_logs:
             decide_tiles(store, region, config.decision)

@@ -125,13 +125,15 @@ def patches_build_cmd(db: Path = _DB, region: str = typer.Option(..., "--region"
     from changedet.patches import lifecycle as L
     from changedet.patches.build import build_patches
     from changedet.patches.vet import vet_patch
+    from changedet.patches.vet_rules import region_vet_config
     from mapstore.store import StoreError
 
     with _patch_store(db, False, wait_s) as store:
         try:
             ps = build_patches(store, region)
             if not no_vet:
-                ps = [vet_patch(store, p) for p in ps]
+                cfg = region_vet_config(store, region)  # the region's rule set (changedet vet-rules)
+                ps = [vet_patch(store, p, cfg) for p in ps]
         except StoreError as e:
             fail(str(e))
     rows = [L.patch_summary(p) for p in ps]

@@ -21,13 +21,22 @@ Per patch ("review rules": the patch needs a person):
                     loaded and routed by Lanelet2 itself, shows an error the same map without the patch does not
                     have (`mapstore.lanelet2_validation`: load errors, checkValidity(), crossing bounds, dangling
                     successors, crosswalks with no road under them). Skipped when lanelet2 is not installed.
+  * crossing_overlap - a new or moved crossing covers more than `max_crossing_overlap_share` of another live
+                    crossing (or the other of it): one crossing drawn twice. Off in the shipped rule set.
+  * divider_outside_road - a new or moved divider has, over more than `max_outside_share` of its length, a road
+                    edge (boundary) within `road_reach_m` on one side only: it lies beyond the kerb. Off in the
+                    shipped rule set.
+The op rule "geometry" is split in the rule set as geometry (valid, non-degenerate; cannot be turned off),
+self_intersection and length. Which rules run, and their numbers, come from a region's rule set
+(`changedet.patches.vet_rules`, the shipped `vet_rules.json`); a rule in `VetConfig.off` does not run.
 Outcome: `rejected` when no op survives the op rules; else `needs_review` when any review rule
-fires; else `approved`. Reasons name the op (kind, element id) and the numbers.
+fires; else `approved`. Reasons name the op (kind, element id) and the numbers; `VetResult.findings` says which
+rule gave each (`changedet.patches.vet_rules.vet_report` is the JSON of one patch's vetting).
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 import shapely
@@ -35,7 +44,7 @@ from shapely.geometry import LineString, Point, Polygon
 
 from changedet.patches.model import Patch, patch_confidence
 from mapstore import tiles
-from mapstore.elements import MapElement, validate_element
+from mapstore.elements import BOUNDARY, DIVIDER, PED_CROSSING, MapElement, validate_element
 from mapstore.store import MapStore
 from mapstore.versioning import Op
 
@@ -60,6 +69,36 @@ class VetConfig:
     # how far around the patch's geometry the lanelet2 rule builds the map: a lanelet is <= ~30 m long in city
     # maps (mapping_example.osm: median 11 m), so its neighbours and successors are inside
     lanelet2_margin_m: float = 30.0
+    # two drawn crossings may touch (outlines +- 0.3 m over a ~4 m wide crossing: < 10 % of either); more overlap
+    # is one crossing drawn twice
+    max_crossing_overlap_share: float = 0.1
+    road_reach_m: float = 20.0  # a road edge this far from a divider counts: 6 lanes x 3.5 m is ~21 m kerb to kerb
+    max_outside_share: float = 0.5  # more than half a divider's length with a road edge on one side only
+    road_sample_step_m: float = 1.0  # where along a divider the road edges are looked for
+    # rules that do not run (names of changedet.patches.vet_rules.RULES); the shipped rule set leaves the two rules
+    # added with it (issue 32) off, so vetting is what it was before rule sets
+    off: frozenset[str] = frozenset({"crossing_overlap", "divider_outside_road"})
+    rule_set: str = ""  # the rule set these numbers came from: "name@digest" (changedet.patches.vet_rules), "" = code
+
+    def runs(self, rule: str) -> bool:
+        """Whether a rule runs under this config."""
+        legacy = {"continuity": self.check_continuity, "lanelet2": self.check_lanelet2}
+        return rule not in self.off and legacy.get(rule, True)
+
+
+@dataclass(frozen=True)
+class Finding:
+    """One rule's complaint: `kind` "drop" (an op rule: the op is dropped) or "review" (the patch needs a person)."""
+
+    rule: str
+    kind: str
+    message: str
+    element_id: str | None = None
+    op: str | None = None
+
+    def to_json(self) -> dict:
+        return {"rule": self.rule, "kind": self.kind, "op": self.op, "element_id": self.element_id,
+                "message": self.message}
 
 
 @dataclass
@@ -68,6 +107,7 @@ class VetResult:
     reasons: list[str]
     kept: list[Op]
     dropped: list[tuple[Op, list[str]]]
+    findings: list[Finding] = field(default_factory=list)
 
 
 def _name(op: Op) -> str:
@@ -76,35 +116,41 @@ def _name(op: Op) -> str:
 
 def op_reasons(op: Op, cfg: VetConfig) -> list[str]:
     """Why an op must be dropped (empty: it passes the op rules)."""
-    out = []
+    return [msg for _, msg in op_findings(op, cfg)]
+
+
+def op_findings(op: Op, cfg: VetConfig) -> list[tuple[str, str]]:
+    """(rule, reason) for every op rule the op fails (empty: it passes)."""
+    out: list[tuple[str, str]] = []
     ev = op.evidence
     removes = op.kind == "retire" or ev.get("kind") == "trimmed"
     if removes:
         t = int(ev.get("traversals", 0))
-        if t < cfg.min_support:
-            out.append(f"{_name(op)}: its cells were observed by {t} traversals < {cfg.min_support}")
+        if cfg.runs("support") and t < cfg.min_support:
+            out.append(("support", f"{_name(op)}: its cells were observed by {t} traversals < {cfg.min_support}"))
         rel = float(ev.get("rel_share", 0.0))
-        if rel > cfg.max_retire_rel_share:
-            out.append(f"{_name(op)}: its cells are mostly reliable (reliable share {rel:.2f} > "
-                       f"{cfg.max_retire_rel_share})")
+        if cfg.runs("reliable") and rel > cfg.max_retire_rel_share:
+            out.append(("reliable", f"{_name(op)}: its cells are mostly reliable (reliable share {rel:.2f} > "
+                                    f"{cfg.max_retire_rel_share})"))
     else:
         s = int(ev.get("support", 0))
-        if s < cfg.min_support:
-            out.append(f"{_name(op)}: support {s} traversal(s) < {cfg.min_support}")
-        out += _new_place_reasons(op, cfg)
+        if cfg.runs("support") and s < cfg.min_support:
+            out.append(("support", f"{_name(op)}: support {s} traversal(s) < {cfg.min_support}"))
+        if cfg.runs("new_place"):
+            out += [("new_place", r) for r in _new_place_reasons(op, cfg)]
     if op.geom is not None:
         try:
             validate_element(MapElement(op.element_id, op.cls, op.geom))
         except ValueError as e:
-            out.append(f"{_name(op)}: invalid geometry ({e})")
+            out.append(("geometry", f"{_name(op)}: invalid geometry ({e})"))
             return out
         if isinstance(op.geom, LineString):
-            if not op.geom.is_simple:
-                out.append(f"{_name(op)}: line crosses itself")
-            if op.geom.length < cfg.min_length_m:
-                out.append(f"{_name(op)}: length {op.geom.length:.2f} m < {cfg.min_length_m} m")
-        elif isinstance(op.geom, Polygon) and op.geom.area < cfg.min_crossing_area_m2:
-            out.append(f"{_name(op)}: area {op.geom.area:.2f} m^2 < {cfg.min_crossing_area_m2} m^2")
+            if cfg.runs("self_intersection") and not op.geom.is_simple:
+                out.append(("self_intersection", f"{_name(op)}: line crosses itself"))
+            if cfg.runs("length") and op.geom.length < cfg.min_length_m:
+                out.append(("length", f"{_name(op)}: length {op.geom.length:.2f} m < {cfg.min_length_m} m"))
+        elif isinstance(op.geom, Polygon) and cfg.runs("length") and op.geom.area < cfg.min_crossing_area_m2:
+            out.append(("length", f"{_name(op)}: area {op.geom.area:.2f} m^2 < {cfg.min_crossing_area_m2} m^2"))
     return out
 
 
@@ -168,7 +214,7 @@ def _size(store: MapStore, patch: Patch, ops: list[Op], cfg: VetConfig) -> list[
 def _lanelet2(store: MapStore, patch: Patch, ops: list[Op], cfg: VetConfig) -> list[str]:
     """Errors Lanelet2 finds in the map around the patch with its ops applied and not without them."""
     geoms = [g for op in ops for g in (op.geom, op.old_geom) if g is not None]
-    if not cfg.check_lanelet2 or not geoms:
+    if not geoms:
         return []
     try:
         from mapstore.lanelet2_validation import new_issues
@@ -184,25 +230,102 @@ def _lanelet2(store: MapStore, patch: Patch, ops: list[Op], cfg: VetConfig) -> l
             for i in new_issues(store.get_region(patch.region), v, els, lanes, ops)]
 
 
+def _crossing_overlap(store: MapStore, patch: Patch, ops: list[Op], cfg: VetConfig) -> list[str]:
+    """New or moved crossings that cover another crossing (live at the base version, or new in the patch)."""
+    new = [op for op in ops if op.cls == PED_CROSSING and isinstance(op.geom, Polygon) and op.geom.area > 0]
+    if not new:
+        return []
+    removed = {op.element_id for op in ops if op.kind in ("retire", "replace")}
+    box = shapely.union_all([op.geom for op in new]).bounds
+    others = [(e.id, e.geom) for e in store.elements(patch.region, patch.base_version, bbox=box, classes=[PED_CROSSING])
+              if e.id not in removed and isinstance(e.geom, Polygon) and e.geom.area > 0]
+    out, seen = [], set()
+    for op in new:
+        for oid, g in others + [(o.element_id, o.geom) for o in new if o is not op]:
+            pair = frozenset((op.element_id, oid))
+            if pair in seen:
+                continue
+            seen.add(pair)
+            share = op.geom.intersection(g).area / min(op.geom.area, g.area)
+            if share > cfg.max_crossing_overlap_share:
+                out.append(f"{_name(op)}: overlaps crossing {oid} by {share:.0%} of the smaller "
+                           f"(> {cfg.max_crossing_overlap_share:.0%}): one crossing drawn twice?")
+    return out
+
+
+def _one_sided_share(line: LineString, edges: shapely.STRtree, cfg: VetConfig) -> tuple[float, int]:
+    """(share of the judged samples along `line` with a road edge on one side only, number judged): a sample is
+    judged when a perpendicular ray of `road_reach_m` meets a road edge on at least one side."""
+    at = np.arange(cfg.road_sample_step_m / 2, line.length, cfg.road_sample_step_m)  # (S,)
+    if len(at) == 0:
+        return 0.0, 0
+    eps = min(cfg.road_sample_step_m / 4, line.length / 4)
+    p = shapely.get_coordinates(line.interpolate(at))  # (S, 2)
+    a = shapely.get_coordinates(line.interpolate(np.maximum(at - eps, 0.0)))  # (S, 2)
+    b = shapely.get_coordinates(line.interpolate(np.minimum(at + eps, line.length)))  # (S, 2)
+    t = b - a
+    t /= np.maximum(np.linalg.norm(t, axis=1, keepdims=True), 1e-9)
+    n = np.stack([-t[:, 1], t[:, 0]], axis=1) * cfg.road_reach_m  # (S, 2) left normal
+    hit = []
+    for sign in (1.0, -1.0):
+        rays = shapely.linestrings(np.stack([p, p + sign * n], axis=1))  # (S,) two-point rays
+        idx = edges.query(rays, predicate="intersects")  # (2, K): ray index, edge index
+        h = np.zeros(len(at), dtype=bool)
+        h[idx[0]] = True
+        hit.append(h)
+    judged = hit[0] | hit[1]
+    if not judged.any():
+        return 0.0, 0
+    return float((hit[0] ^ hit[1])[judged].mean()), int(judged.sum())
+
+
+def _outside_road(store: MapStore, patch: Patch, ops: list[Op], cfg: VetConfig) -> list[str]:
+    """New or moved dividers with a road edge on one side only over most of their length."""
+    new = [op for op in ops if op.cls == DIVIDER and isinstance(op.geom, LineString)
+           and op.evidence.get("kind") != "trimmed"]
+    if not new:
+        return []
+    removed = {op.element_id for op in ops if op.kind in ("retire", "replace")}
+    box = shapely.union_all([op.geom for op in new]).buffer(cfg.road_reach_m).bounds
+    edges = [e.geom for e in store.elements(patch.region, patch.base_version, bbox=box, classes=[BOUNDARY])
+             if e.id not in removed] + [op.geom for op in ops if op.cls == BOUNDARY and op.geom is not None]
+    if not edges:  # no road edge known here: nothing to be outside of
+        return []
+    tree = shapely.STRtree(edges)
+    out = []
+    for op in new:
+        share, judged = _one_sided_share(op.geom, tree, cfg)
+        if judged and share > cfg.max_outside_share:
+            out.append(f"{_name(op)}: {share:.0%} of its length has a road edge on one side only within "
+                       f"{cfg.road_reach_m} m (> {cfg.max_outside_share:.0%}): it lies outside the road")
+    return out
+
+
 def vet(store: MapStore, patch: Patch, cfg: VetConfig = VetConfig()) -> VetResult:
     """Run every rule on a patch (does not write)."""
-    kept, dropped, reasons = [], [], []
+    kept, dropped, reasons, findings = [], [], [], []
     for op in patch.ops:
-        r = op_reasons(op, cfg)
+        r = op_findings(op, cfg)
         if r:
-            dropped.append((op, r))
-            reasons += [f"dropped {x}" for x in r]
+            dropped.append((op, [m for _, m in r]))
+            reasons += [f"dropped {m}" for _, m in r]
+            findings += [Finding(rule, "drop", m, op.element_id, op.kind) for rule, m in r]
         else:
             kept.append(op)
     if not kept:
-        return VetResult("rejected", reasons or ["no operations"], kept, dropped)
-    review = [op for op in kept if op.geom is not None and float(op.evidence.get("spread_m", 0.0)) > cfg.max_spread_m]
-    review_reasons = [f"{_name(op)}: traversals disagree by {op.evidence['spread_m']:.2f} m > {cfg.max_spread_m} m"
-                      for op in review]
-    review_reasons += (_continuity(store, patch, kept, cfg) if cfg.check_continuity else []) + _size(store, patch, kept, cfg)
-    review_reasons += _lanelet2(store, patch, kept, cfg)
-    status = "needs_review" if review_reasons else "approved"
-    return VetResult(status, reasons + review_reasons or ["all rules passed"], kept, dropped)
+        return VetResult("rejected", reasons or ["no operations"], kept, dropped, findings)
+    review: list[tuple[str, str]] = []
+    if cfg.runs("spread"):
+        review += [("spread", (f"{_name(op)}: traversals disagree by {op.evidence['spread_m']:.2f} m > "
+                               f"{cfg.max_spread_m} m"))
+                   for op in kept if op.geom is not None and float(op.evidence.get("spread_m", 0.0)) > cfg.max_spread_m]
+    for rule, check in (("continuity", _continuity), ("size", _size), ("crossing_overlap", _crossing_overlap),
+                        ("divider_outside_road", _outside_road), ("lanelet2", _lanelet2)):
+        if cfg.runs(rule):
+            review += [(rule, m) for m in check(store, patch, kept, cfg)]
+    findings += [Finding(rule, "review", m) for rule, m in review]
+    status = "needs_review" if review else "approved"
+    return VetResult(status, reasons + [m for _, m in review] or ["all rules passed"], kept, dropped, findings)
 
 
 def vet_patch(store: MapStore, patch: Patch, cfg: VetConfig = VetConfig()) -> Patch:
@@ -213,6 +336,7 @@ def vet_patch(store: MapStore, patch: Patch, cfg: VetConfig = VetConfig()) -> Pa
     res = vet(store, patch, cfg)
     patch.status = res.status
     patch.reasons = res.reasons
+    patch.provenance["vet"] = {"rule_set": cfg.rule_set, "findings": [f.to_json() for f in res.findings]}
     if res.dropped:
         patch.provenance["dropped_ops"] = (patch.provenance.get("dropped_ops", [])
                                            + [op.to_json() | {"reasons": r} for op, r in res.dropped])
