@@ -49,6 +49,7 @@ from changedet.frames.snapshot import PriorSnapshot
 from changedet.frames.sources import make_source, model_for_run
 from changedet.paths import project_data_dir
 from flows.runners import make_task_runner
+from flows.server_guard import guard_temporary_server
 from mapstore.store import MapStore
 
 TASK_RETRIES = 2  # transient failures (I/O hiccups, a worker lost) are retried twice ...
@@ -251,6 +252,7 @@ def run_nightly(db: str | Path, logs: str | Path, runner: str = "thread", worker
     # The lock, before Prefect's start-up: a second writer hears who writes in a moment. The flow opens the
     # store again (the same wait), so a writer that slips in between is reported the same way.
     MapStore.open(db, wait_s=wait_s).close()
+    guard_temporary_server()  # a temporary server dies with this process, even after kill -9
     return nightly(db=str(db), logs=str(logs), runner=runner, workers=workers, address=address,
                    auto_apply=auto_apply, frames=frames, model=None if model is None else str(model),
                    out=None if out is None else str(out), seed=seed, wait_s=wait_s, window=window)
