@@ -11,6 +11,9 @@ A model name is a base name plus ablation suffixes, joined by "-":
                                          decoder instead). pgmapnet-nosd-nomem-nossm is the baseline row.
                                          -noanchor: learned queries, as the paper (ours: anchored at the
                                          memory's and the SD roads' candidate vectors; changedet.synth.sd_anchors)
+  dense                                  the dense perception network (models/dense.py): per-cell class and
+                                         direction heads on the BEV encoder, vectorised; sensor only (the
+                                         no-prior row's network, issue 30)
 
 Suffixes are written in the order above (``canonical_name``). A checkpoint records its model in
 ``meta["model"]`` and ``meta["family"]`` (written by changedet.training); the name is also
@@ -30,6 +33,9 @@ from torch import nn
 
 from models.bev import DEFAULT_GRID, BEVGrid
 from models.config import LEGACY_FIELD_VALUES, ModelConfig, config_by_name
+from models.dense import DenseNet, build_dense
+from models.dense_config import DenseConfig, dense_config_by_name
+from models.dense_losses import dense_losses
 from models.evaluator import EvalConfig
 from models.pgmapnet import PGMapNet, build_pgmapnet
 from models.pgmapnet_config import RANGES, PGMapNetConfig, pgmapnet_config_by_name
@@ -39,7 +45,8 @@ from models.train import read_checkpoint
 
 PMM_BASES = ("priormaskmap", "hrmapnet", "noprior")
 PG_BASE = "pgmapnet"
-BASE_MODELS = PMM_BASES + (PG_BASE,)
+DENSE_BASE = "dense"
+BASE_MODELS = PMM_BASES + (PG_BASE, DENSE_BASE)
 # suffix -> the config flag it switches off, in canonical order
 PMM_ABLATIONS: dict[str, str] = {"novec": "use_vector_prior", "noscp": "use_scp", "nocrm": "use_crm"}
 PG_ABLATIONS: dict[str, str] = {"nosd": "use_sd", "nomem": "use_global_memory", "nossm": "use_ssm_decoder",
@@ -49,13 +56,13 @@ DEFAULT_RANGE = "60x30"
 PMM_TABLE4 = ("priormaskmap", "priormaskmap-novec", "priormaskmap-noscp", "priormaskmap-nocrm")
 PG_TABLE2 = ("pgmapnet-nosd-nomem-nossm", "pgmapnet-nomem-nossm", "pgmapnet-nossm", "pgmapnet")
 
-Network = PriorMaskMap | PGMapNet
-AnyConfig = ModelConfig | PGMapNetConfig
+Network = PriorMaskMap | PGMapNet | DenseNet
+AnyConfig = ModelConfig | PGMapNetConfig | DenseConfig
 
 
 @dataclass(frozen=True)
 class ModelSpec:
-    """A parsed model name: canonical name, family ("priormaskmap" or "pgmapnet") and config."""
+    """A parsed model name: canonical name, family ("priormaskmap", "pgmapnet" or "dense") and config."""
 
     name: str
     family: str
@@ -106,7 +113,11 @@ def parse_model(name: str, config: str = "tiny", range_name: str = DEFAULT_RANGE
                                   **{PG_ABLATIONS[s]: False for s in suffixes})
         return ModelSpec(canonical_name(name), PG_BASE, cfg)
     if range_name != DEFAULT_RANGE:
+        if base == DENSE_BASE:
+            raise ValueError(f"model {name!r}: only PGMapNet has the {range_name} range (dense: {DEFAULT_RANGE})")
         raise ValueError(f"model {name!r}: only PGMapNet has the {range_name} range (PriorMaskMap: {DEFAULT_RANGE})")
+    if base == DENSE_BASE:
+        return ModelSpec(DENSE_BASE, DENSE_BASE, dense_config_by_name(config))
     cfg = dataclasses.replace(config_by_name(config, base), **{PMM_ABLATIONS[s]: False for s in suffixes})
     return ModelSpec(canonical_name(name), "priormaskmap", cfg)
 
@@ -115,17 +126,22 @@ def name_of(cfg: AnyConfig) -> str:
     """The canonical model name of a config (from its variant and ablation flags)."""
     if isinstance(cfg, PGMapNetConfig):
         return "-".join([PG_BASE] + [s for s, flag in PG_ABLATIONS.items() if not getattr(cfg, flag)])
+    if isinstance(cfg, DenseConfig):
+        return DENSE_BASE
     if cfg.variant != "priormaskmap":
         return cfg.variant
     return "-".join(["priormaskmap"] + [s for s, flag in PMM_ABLATIONS.items() if not getattr(cfg, flag)])
 
 
 def spec_of(cfg: AnyConfig) -> ModelSpec:
-    return ModelSpec(name_of(cfg), PG_BASE if isinstance(cfg, PGMapNetConfig) else "priormaskmap", cfg)
+    family = PG_BASE if isinstance(cfg, PGMapNetConfig) else DENSE_BASE if isinstance(cfg, DenseConfig) else "priormaskmap"
+    return ModelSpec(name_of(cfg), family, cfg)
 
 
 def build_network(spec: ModelSpec | AnyConfig) -> Network:
     cfg = spec.cfg if isinstance(spec, ModelSpec) else spec
+    if isinstance(cfg, DenseConfig):
+        return build_dense(cfg)
     return build_pgmapnet(cfg) if isinstance(cfg, PGMapNetConfig) else build_model(cfg)
 
 
@@ -147,6 +163,8 @@ def loss_function(model: nn.Module) -> Callable[[dict, dict], dict] | None:
     """The training loss of the network (None: models.train's default, PriorMaskMap's compute_losses)."""
     if is_pgmapnet(model):
         return lambda out, batch: compute_pgmapnet_losses(out, batch, model.cfg)
+    if isinstance(model, DenseNet):
+        return lambda out, batch: dense_losses(out, batch, model.cfg)
     return None
 
 
@@ -160,8 +178,11 @@ def _from_dict(cls, d: dict):
 def checkpoint_spec(ck: dict) -> ModelSpec:
     """The ModelSpec of a raw checkpoint dict (models.train.read_checkpoint)."""
     meta = ck.get("meta", {})
-    family = meta.get("family") or (PG_BASE if "use_ssm_decoder" in ck["model_config"] else "priormaskmap")
-    cfg = _from_dict(PGMapNetConfig if family == PG_BASE else ModelConfig, ck["model_config"])
+    keys = ck["model_config"]
+    family = meta.get("family") or (PG_BASE if "use_ssm_decoder" in keys else DENSE_BASE if "head_channels" in keys
+                                    else "priormaskmap")
+    config_cls = {PG_BASE: PGMapNetConfig, DENSE_BASE: DenseConfig}.get(family, ModelConfig)
+    cfg = _from_dict(config_cls, ck["model_config"])
     return spec_of(cfg)
 
 
@@ -182,7 +203,7 @@ def load_network(checkpoint: Path | str, expect: str | None = None) -> tuple[Net
 
 
 __all__ = [
-    "BASE_MODELS", "PG_ABLATIONS", "PG_TABLE2", "PMM_ABLATIONS", "PMM_TABLE4", "ModelSpec", "build_network",
+    "BASE_MODELS", "DENSE_BASE", "PG_ABLATIONS", "PG_TABLE2", "PMM_ABLATIONS", "PMM_TABLE4", "ModelSpec", "build_network",
     "canonical_name", "checkpoint_spec", "is_pgmapnet", "load_network", "loss_function", "name_of",
     "network_eval_config", "network_grid", "parse_model", "spec_of", "with_ablations",
 ]
