@@ -38,7 +38,8 @@ from changedet.bench.bootstrap import BootstrapRunConfig, run_bootstrap
 from changedet.frames.sources import default_source_kind
 from changedet.paths import project_data_dir, remove_outputs
 from changedet.synth.drives import DriveConfig
-from changedet.synth.simulate import SimulateConfig, make_scenario, truth_dir, write_night, write_truth
+from changedet.synth.simulate import (SimulateConfig, make_scenario, recent_start_ns, truth_dir, write_night,
+                                     write_truth)
 from mapstore.elements import CLASS_NAMES, MapElement
 from mapstore.geojson_io import export_geojson
 from mapstore.importers import ImportResult
@@ -177,7 +178,8 @@ def run_demo(night_runner: NightRunner, out: str | Path | None = None, frames: s
     # 2. the true world and the fleet plan
     t = time.perf_counter()
     scfg = SimulateConfig(n_changes=cfg.n_changes, n_drives=cfg.nights * cfg.drives_per_night, nights=cfg.nights,
-                          seed=cfg.seed, changed_share=cfg.changed_share, drive=DriveConfig(duration_s=cfg.duration_s))
+                          seed=cfg.seed, changed_share=cfg.changed_share,
+                          drive=DriveConfig(duration_s=cfg.duration_s, start_time_ns=recent_start_ns(cfg.nights)))
     scenario = make_scenario(prior, lanes, region, version, scfg)
     write_truth(scenario, logs)
     rows = []

@@ -24,9 +24,16 @@ def simulate_cmd(db: Path = typer.Option(..., "--db", help="DuckDB store with th
                  night: Optional[list[int]] = typer.Option(None, "--night", help="Write only this night (repeatable); "
                                                            "the scenario is the same, so nights can be written later."),
                  duration: float = typer.Option(30.0, "--duration", help="Seconds per drive (2 frames a second)."),
+                 start: Optional[str] = typer.Option(None, "--start", metavar="YYYY-MM-DD",
+                                                     help="UTC day of night 1's drives (night k drives on the day "
+                                                     "k-1 after); default: --nights days before today, so the last "
+                                                     "night is yesterday. Give it to write --night K on a later "
+                                                     "day with the same timestamps."),
                  wait_s: float = typer.Option(10.0, "--wait", help="Seconds to wait while a flow holds the store."),
                  as_json: bool = typer.Option(False, "--json", help="Machine-readable output.")) -> None:
-    """Apply N real-world changes to the stored map (the true world), write drive logs in it, and the truth beside them."""
+    """Apply N real-world changes to the stored map (the true world), write drive logs in it, and the truth beside them.
+
+    The drives are dated in the recent past (the last night yesterday, UTC) unless --start says otherwise."""
     from rich.progress import Progress
 
     from changedet.synth.changes import ChangeNotApplicable
@@ -37,9 +44,11 @@ def simulate_cmd(db: Path = typer.Option(..., "--db", help="DuckDB store with th
 
     if duration <= 0:
         usage(f"--duration must be > 0 seconds, got {duration}")
+    start_ns = _start_ns(start, nights)
     try:
         cfg = SimulateConfig(n_changes=changes, n_drives=drives, nights=nights, seed=seed,
-                             mix=parse_mix(mix) if mix is not None else None, drive=DriveConfig(duration_s=duration))
+                             mix=parse_mix(mix) if mix is not None else None,
+                             drive=DriveConfig(duration_s=duration, start_time_ns=start_ns))
         with MapStore.open(db, read_only=True, wait_s=wait_s) as store, \
                 Progress(disable=as_json, transient=True) as bar:
             n_logs = drives if not night else None
@@ -54,6 +63,22 @@ def simulate_cmd(db: Path = typer.Option(..., "--db", help="DuckDB store with th
     kinds = ", ".join(c["change_type"] for c in info["changes"]) or "none"
     typer.echo(f"{region}: {len(info['changes'])} changes ({kinds}); wrote {info['logs']} logs "
                f"({info['frames']} frames) to {out}; ground truth in {info['ground_truth']}")
+
+
+def _start_ns(start: Optional[str], nights: int) -> int:
+    """Day 0 of the simulated fleet in ns: the --start day (UTC midnight), else `nights` days before today."""
+    from datetime import UTC, datetime
+
+    from changedet.synth.drives import NS_PER_S
+    from changedet.synth.simulate import recent_start_ns
+
+    if start is None:
+        return recent_start_ns(max(nights, 1))
+    try:
+        day = datetime.strptime(start, "%Y-%m-%d").replace(tzinfo=UTC)
+    except ValueError:
+        usage(f"--start must be a day YYYY-MM-DD, got {start!r}")
+    return int(day.timestamp()) * NS_PER_S
 
 
 logs_app = typer.Typer(help="Drive logs: bring real sensor logs into the pipeline's log format; list the "

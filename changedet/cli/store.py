@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 from typing import Optional
 
@@ -17,11 +18,27 @@ EXPORT_FORMATS = ("geojson", "lanelet2")
 
 
 
-def _read_source(fmt: str, path: str, region: str, store, crs: Optional[str], lenient: bool = False):
+def _osm_hd_world(path: str, region: str, extent_m: Optional[float]):
+    """The drivable HD world generated from an OSM extract's roads (changedet.synth.osm_world, as `changedet demo`
+    builds it): lanes, dividers, crossings and boundaries, with the SD roads, as one ImportResult."""
+    from changedet.synth.osm_world import OSMWorldConfig, build_osm_world
+    from mapstore.importers import ImportResult
+
+    reg, world = build_osm_world(path, region, OSMWorldConfig(extent_m=extent_m))
+    name = path.removeprefix("osm:") if path.startswith("osm:") else Path(path).name
+    where = "" if extent_m is None else f"@{extent_m:g}m"
+    return ImportResult(reg, world.elements, world.lanes, world.sd_roads, source=f"osm-world:{name}{where}")
+
+
+def _read_source(fmt: str, path: str, region: str, store, crs: Optional[str], lenient: bool = False,
+                 hd_world: bool = False, extent_m: Optional[float] = None):
     """The importer's result for `path` in format `fmt` (mapstore.sources, the reader every command uses); a GeoJSON
-    file goes into the stored region, or with --crs into a new frame at its centroid."""
+    file goes into the stored region, or with --crs into a new frame at its centroid; an OSM extract with
+    `hd_world` becomes the HD world generated from its roads."""
     from mapstore.sources import read_source
 
+    if hd_world:
+        return _osm_hd_world(path, region, extent_m)
     if fmt != "geojson":
         return read_source(path, region, fmt, lenient=lenient)
     from mapstore.crs import tmerc_region, utm_region_at
@@ -87,6 +104,13 @@ def import_cmd(fmt: str = typer.Argument(..., metavar="FORMAT",
                region: str = typer.Option(..., "--region", help="Region to import into."),
                crs: Optional[str] = typer.Option(None, "--crs", help="GeoJSON into a NEW region: its frame, "
                                                  "utm or tmerc, with the origin at the data's centroid."),
+               hd_world: bool = typer.Option(False, "--hd-world", help="OSM: generate a drivable HD map from the "
+                                             "extract's roads (lanes from the `lanes` tag, dividers, crossings, "
+                                             "boundaries, as `changedet demo` does) instead of the road layer "
+                                             "alone, so `changedet simulate` has lanes to drive on."),
+               extent_m: Optional[float] = typer.Option(None, "--extent", help="With --hd-world: keep a square of "
+                                                        "this many metres around the extract's centre (default: "
+                                                        "the whole extract)."),
                lenient: bool = typer.Option(False, "--lenient", help="OpenDRIVE: import a network whose links "
                                             "point at roads, junctions or lanes it lacks, dropping those links "
                                             "(a warning counts them); without it such a file is refused."),
@@ -114,13 +138,19 @@ def import_cmd(fmt: str = typer.Argument(..., metavar="FORMAT",
         fail(f"--crs must be one of {', '.join(NEW_REGION_FRAMES)}, got {crs!r}")
     if lenient and fmt != "opendrive":
         usage(f"--lenient applies to opendrive imports only, got format {fmt}")
+    if hd_world and fmt != "osm":
+        usage(f"--hd-world applies to osm imports only, got format {fmt}")
+    if extent_m is not None and not hd_world:
+        usage("--extent needs --hd-world")
+    if extent_m is not None and not (math.isfinite(extent_m) and extent_m > 0):
+        usage(f"--extent must be a positive number of metres, got {extent_m:g}")
     from rich.console import Console
 
     console = Console(stderr=True, quiet=as_json)
     try:
         with MapStore.open(db) as store:
             with console.status(f"reading {fmt} {path} ..."):
-                result = _read_source(fmt, path, region, store, crs, lenient)
+                result = _read_source(fmt, path, region, store, crs, lenient, hd_world, extent_m)
             existing = {r.name: r for r in store.regions()}.get(region)
             reprojected = existing is not None and existing != dataclasses.replace(result.region, name=region)
             if reprojected:
@@ -130,7 +160,7 @@ def import_cmd(fmt: str = typer.Argument(..., metavar="FORMAT",
             totals = store.class_counts(region)
     except ModuleNotFoundError as e:
         fail(f"the {fmt} importer is not available ({e})")
-    except (ImportFormatError, StoreError, CRSError, FileNotFoundError) as e:
+    except (ImportFormatError, StoreError, CRSError, FileNotFoundError, ValueError) as e:
         fail(str(e))
     for w in result.warnings:
         warn(w)

@@ -23,7 +23,7 @@ from __future__ import annotations
 import json
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from datetime import UTC, datetime
+from datetime import UTC, date, datetime, timedelta
 from pathlib import Path
 
 import numpy as np
@@ -105,6 +105,15 @@ class Scenario:
         if not 1 <= night <= self.config.nights:
             raise ValueError(f"scenario {self.scenario_id}: night {night} is not in 1..{self.config.nights}")
         return [p for p in self.plan if p.night == night]
+
+
+def recent_start_ns(nights: int, today: date | None = None) -> int:
+    """Day 0 of a fleet whose last night's drives were yesterday: UTC midnight `nights` days before `today`
+    (default: today, UTC), in ns. So what a simulated fleet saw is "recent" (`changed_tiles ... last_seen >= now() -
+    INTERVAL 7 DAY` finds it), and two runs on one day write the same timestamps."""
+    day = today if today is not None else datetime.now(UTC).date()
+    start = datetime.combine(day - timedelta(days=nights), datetime.min.time(), tzinfo=UTC)
+    return int(start.timestamp()) * NS_PER_S
 
 
 def truth_dir(out: str | Path) -> Path:
@@ -322,5 +331,5 @@ def read_true_elements(out: str | Path) -> list[MapElement]:
 
 
 __all__ = ["PlannedDrive", "Scenario", "SimulateConfig", "SimulationResult", "TruthChange",
-           "make_scenario", "read_true_elements", "read_truth", "render_drive", "scenario_from_store", "simulate",
+           "make_scenario", "read_true_elements", "read_truth", "recent_start_ns", "render_drive", "scenario_from_store", "simulate",
            "truth_dir", "write_night", "write_truth"]
