@@ -241,18 +241,21 @@ def review_cmd(patch_ids: Optional[list[str]] = typer.Argument(None, metavar="[P
                region: Optional[str] = typer.Option(None, "--region", help="Only patches of this region."),
                wait_s: float = typer.Option(10.0, "--wait", help="Seconds to wait while a flow holds the store."),
                as_json: bool = typer.Option(False, "--json", help="Machine-readable output.")) -> None:
-    """Draw one review picture per patch (prior | erroneous evidence | drives | patched map) and an HTML index."""
-    from changedet.patches.review import ReviewError, picture_name, render_review, select_patches
+    """Draw one review picture per patch (prior | erroneous evidence | drives | patched map), an HTML index, and a
+    review map page (map.html: the layers on a pannable map, click a patch for its ops, reasons and picture)."""
+    from changedet.patches.review import ReviewError, picture_name, select_patches
+    from changedet.patches.review_map import render_review_and_maps
     from mapstore.store import MapStore, StoreError
 
     try:
         with MapStore.open(db, read_only=True, wait_s=wait_s) as store:
             ids = [p.patch_id for p in select_patches(store, region, patch_ids)]
-            index = render_review(store, region, ids, out)
+            index, maps = render_review_and_maps(store, region, ids, out)
     except (StoreError, ReviewError) as e:
         fail(str(e))
-    info = {"index": str(index), "patches": ids, "pictures": [str(out / picture_name(i)) for i in ids]}
+    info = {"index": str(index), "patches": ids, "pictures": [str(out / picture_name(i)) for i in ids],
+            "maps": [str(m) for m in maps]}
     if as_json:
         echo_json(info)
     else:
-        typer.echo(f"review of {len(ids)} patch(es): {index}")
+        typer.echo(f"review of {len(ids)} patch(es): {index}, map {', '.join(str(m) for m in maps)}")

@@ -419,9 +419,11 @@ def _patch_section(p: Patch, picture: str, cfg: ReviewConfig) -> str:
 
 
 def write_index(patches: Sequence[Patch], pictures: Sequence[str], out_dir: Path, title: str,
-                cfg: ReviewConfig = ReviewConfig()) -> Path:
-    """Write `out_dir/index.html` linking the pictures (same order as `patches`); returns its path."""
+                cfg: ReviewConfig = ReviewConfig(), links: Sequence[tuple[str, str]] = ()) -> Path:
+    """Write `out_dir/index.html` linking the pictures (same order as `patches`) and the pages in `links`
+    ((file name, text): the review maps, changedet.patches.review_map); returns its path."""
     e = html.escape
+    more = "".join(f'<p class="links"><a href="{e(quote(href))}">{e(text)}</a></p>\n' for href, text in links)
     rows = []
     for p in patches:
         c = p.op_counts()
@@ -432,7 +434,7 @@ def write_index(patches: Sequence[Patch], pictures: Sequence[str], out_dir: Path
     sections = "\n".join(_patch_section(p, pic, cfg) for p, pic in zip(patches, pictures))
     made = datetime.now(UTC).strftime("%Y-%m-%d %H:%M UTC")
     doc = (f'<!DOCTYPE html>\n<html lang="en"><head><meta charset="utf-8"><title>{e(title)}</title>\n{_CSS}\n'
-           f"</head><body>\n<h1>{e(title)}</h1>\n<p>{len(patches)} patch(es), made {e(made)}. Each picture: "
+           f"</head><body>\n<h1>{e(title)}</h1>\n{more}<p>{len(patches)} patch(es), made {e(made)}. Each picture: "
            "prior | erroneous evidence (sum_err / traversals per 0.5 m cell, grey = unobserved) | drives "
            "(observations faint, fused bold) | patched map (retired red dashed, added green, replaced "
            "orange dashed &rarr; blue).</p>\n<table><tr><th>patch</th><th>region</th><th>status</th><th>confidence</th>"
@@ -444,7 +446,7 @@ def write_index(patches: Sequence[Patch], pictures: Sequence[str], out_dir: Path
 
 
 def render_review(store: MapStore, region: str | None, patch_ids: Sequence[str] | None, out_dir: str | Path,
-                  cfg: ReviewConfig = ReviewConfig()) -> Path:
+                  cfg: ReviewConfig = ReviewConfig(), links: Sequence[tuple[str, str]] = ()) -> Path:
     """One picture per patch (the given ids, else every patch of `region`, else of the store) and the HTML
     index, in `out_dir` (created); returns the index path. Unknown ids / no patches: error, nothing written."""
     patches = select_patches(store, region, patch_ids)
@@ -456,4 +458,4 @@ def render_review(store: MapStore, region: str | None, patch_ids: Sequence[str] 
         render_patch(store, p, out / name, cfg)
         pictures.append(name)
     title = f"changedet review: {region}" if region is not None else "changedet review"
-    return write_index(patches, pictures, out, title, cfg)
+    return write_index(patches, pictures, out, title, cfg, links)
