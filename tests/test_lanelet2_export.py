@@ -140,16 +140,19 @@ def test_patched_map_keeps_unchanged_ids(karlsruhe, tmp_path):
     assert rep.kept_ids == len(ls_ids) + len(back.laneletLayer) - 1  # every lanelet and line but the new one
 
 
-@pytest.mark.parametrize("fmt,source,region", [
-    ("av2", "av2/7fab2350-7eaf-3b7e-a39d-6937a4c1bede", "av2_pit"),
-    ("opendrive", "opendrive/bautzen.xodr.gz", "bautzen"),
+@pytest.mark.parametrize("fmt,source,region,options", [
+    ("av2", "av2/7fab2350-7eaf-3b7e-a39d-6937a4c1bede", "av2_pit", []),
+    ("opendrive", "opendrive/bautzen.xodr.gz", "bautzen", []),
+    # the Grosser Stern roundabout: successors in a ring; the file has one link to a junction it lacks
+    ("opendrive", "opendrive/berlin-siegessaeule.xodr.gz", "siegessaeule", ["--lenient"]),
 ])
-def test_av2_and_opendrive_regions_load_and_route(data_dir, tmp_path, capsys, fmt, source, region):
+def test_av2_and_opendrive_regions_load_and_route(data_dir, tmp_path, capsys, fmt, source, region, options):
     path = data_dir / source
     if not path.exists():
         pytest.skip(f"{path} not found")
     db, out = tmp_path / "m.duckdb", tmp_path / f"{region}.osm"
-    assert run_cli(["import", fmt, path, "--db", db, "--region", region], capsys)[0] == 0
+    code, _, err = run_cli(["import", fmt, path, "--db", db, "--region", region, *options], capsys)
+    assert code == 0, err
     code, _, err = run_cli(["export", "--format", "lanelet2", "--db", db, "--region", region, out], capsys)
     assert code == 0, err
     with MapStore.open(db, read_only=True) as store:
@@ -172,6 +175,22 @@ def test_region_without_lanes_is_refused(tmp_path, capsys):
     assert code == 1 and not out.exists()
     line = err.strip()
     assert "\n" not in line and "no lanes" in line and "1 SD roads" in line and str(out) in line, line
+
+
+def test_a_real_osm_region_is_refused_with_what_is_missing(data_dir, tmp_path, capsys):
+    """The issue's target: an OSM import (roads, no lanes) exported to Lanelet2 names what it lacks and what to do."""
+    path = data_dir / "osm" / "bautzen.osm"
+    if not path.exists():
+        pytest.skip(f"{path} not found")
+    db, out = tmp_path / "m.duckdb", tmp_path / "bautzen.osm"
+    assert run_cli(["import", "osm", path, "--db", db, "--region", "bautzen_osm"], capsys)[0] == 0
+    code, _, err = run_cli(["export", "--format", "lanelet2", "--db", db, "--region", "bautzen_osm", out], capsys)
+    with MapStore.open(db, read_only=True) as store:
+        n_roads, n_lanes = len(store.sd_roads("bautzen_osm")), len(store.lanes("bautzen_osm"))
+    assert n_roads > 0 and n_lanes == 0
+    line = err.strip()
+    assert code == 1 and not out.exists() and "\n" not in line, err
+    assert "has no lanes" in line and f"{n_roads} SD roads" in line and "import a lane-level map" in line, line
 
 
 def test_lanelet2_export_usage_errors(karlsruhe, tmp_path, capsys):
