@@ -12,7 +12,8 @@ and resets the evidence of the patch's tiles (`changedet.decide.reset_tiles`: th
 not flagged, and the evidence there was judged against the old geometry). Rolling back restores the
 live set from before the patch exactly (`mapstore.versioning.rollback` when the patch is the latest
 version, `revert` otherwise) and resets the same tiles' evidence again, because it was gathered
-against the patched prior.
+against the patched prior. What the applied patch's tiles held is kept for its review first
+(`changedet.patches.kept_evidence`), so the review still shows the evidence the patch was built from.
 """
 
 from __future__ import annotations
@@ -21,6 +22,7 @@ import json
 from typing import Any
 
 from changedet import decide
+from changedet.patches.kept_evidence import keep_evidence
 from changedet.patches.model import PATCH_STATUSES, PENDING, Patch
 from changedet.patches.moved import MovedConfig, moved_tiles
 from mapstore.store import MapStore, StoreError
@@ -140,6 +142,7 @@ def apply_patch(store: MapStore, patch_id: str, cfg: VersioningConfig = DEFAULT_
             if p.base_version is not None and p.base_version < v - 1:
                 p.reasons.append(f"re-based from version {p.base_version} onto {v - 1}")
             save_patch(store, p)
+            keep_evidence(store, p, reset_set(p))  # what the review of the applied patch draws
             decide.reset_tiles(store, p.region, reset_set(p))
     except PatchConflict as e:
         with store.transaction():

@@ -44,6 +44,7 @@ from mpl_toolkits.axes_grid1.anchored_artists import AnchoredSizeBar  # noqa: E4
 from shapely.geometry import LineString, Polygon  # noqa: E402
 from shapely.geometry.base import BaseGeometry  # noqa: E402
 
+from changedet.patches import kept_evidence  # noqa: E402
 from changedet.patches.fuse import FuseConfig, ObservedVector, clip_to_area, fuse  # noqa: E402
 from changedet.patches.lifecycle import list_patches, load_patch  # noqa: E402
 from changedet.patches.model import Patch  # noqa: E402
@@ -139,9 +140,10 @@ def patch_frame(patch: Patch, margin_m: float) -> tuple[float, float, float, flo
     return (float(box[0] - margin_m), float(box[1] - margin_m), float(box[2] + margin_m), float(box[3] + margin_m))
 
 
-def error_raster(store: MapStore, region: str, frame: tuple[float, float, float, float]
+def error_raster(store: MapStore, region: str, frame: tuple[float, float, float, float], patch: Patch | None = None
                  ) -> tuple[np.ndarray, tuple[float, float, float, float]]:
-    """Mean erroneous probability per traversal of every 0.5 m cell in the frame.
+    """Mean erroneous probability per traversal of every 0.5 m cell in the frame (with `patch`: where its apply
+    reset the evidence, the evidence it kept, changedet.patches.kept_evidence).
 
     Returns (H, W) float64 with NaN for unobserved cells (row 0 = lowest y), and its extent
     (xmin, xmax, ymin, ymax) on cell edges, for imshow(origin='lower')."""
@@ -152,7 +154,7 @@ def error_raster(store: MapStore, region: str, frame: tuple[float, float, float,
     extent = (gx0 * tiles.CELL_SIZE, gx1 * tiles.CELL_SIZE, gy0 * tiles.CELL_SIZE, gy1 * tiles.CELL_SIZE)
     tids = [int(t) for t in tiles.tiles_for_bbox(xmin, ymin, xmax, ymax)]
     marks = ", ".join("?" * len(tids))
-    rows = store.con.execute(
+    rows = kept_evidence.error_cells(store, patch, tids) if patch is not None else store.con.execute(
         f"SELECT tile_id, cell, sum_err / traversals FROM cell_evidence WHERE region = ? AND traversals > 0 "
         f"AND tile_id IN ({marks})", [region, *tids]).fetchall()
     if not rows:
@@ -173,8 +175,9 @@ def patch_logs(patch: Patch) -> list[str] | None:
 
 
 def frame_observations(store: MapStore, region: str, frame: tuple[float, float, float, float],
-                       logs: list[str] | None) -> list[ObservedVector]:
-    """Observations whose bbox overlaps the frame, of the given logs (None: all), sorted by id."""
+                       logs: list[str] | None, patch: Patch | None = None) -> list[ObservedVector]:
+    """Observations whose bbox overlaps the frame, of the given logs (None: all), sorted by id (with `patch`: where
+    its apply reset the evidence, the observations it kept)."""
     xmin, ymin, xmax, ymax = frame
     sql = ("SELECT obs_id, log_id, cls, wkb, score FROM observations WHERE region = ? AND xmax >= ? AND xmin <= ? "
            "AND ymax >= ? AND ymin <= ?")
@@ -182,7 +185,8 @@ def frame_observations(store: MapStore, region: str, frame: tuple[float, float, 
     if logs is not None:
         sql += f" AND log_id IN ({', '.join('?' * len(logs))})"
         params += logs
-    rows = store.con.execute(sql + " ORDER BY obs_id", params).fetchall()
+    rows = store.con.execute(sql + " ORDER BY obs_id", params).fetchall() if patch is None else [
+        r for r in kept_evidence.observations(store, patch, frame) if logs is None or r[1] in logs]
     return [ObservedVector(r[0], r[1], int(r[2]), shapely.from_wkb(r[3]), 1.0 if r[4] is None else float(r[4]))
             for r in rows]
 
@@ -259,8 +263,8 @@ def render_patch(store: MapStore, patch: Patch, path: Path, cfg: ReviewConfig = 
     frame = patch_frame(patch, cfg.margin_m)
     base = base_version(store, patch)
     prior = store.elements(patch.region, base, bbox=frame)
-    heat, extent = error_raster(store, patch.region, frame)
-    obs = frame_observations(store, patch.region, frame, patch_logs(patch))
+    heat, extent = error_raster(store, patch.region, frame, patch)
+    obs = frame_observations(store, patch.region, frame, patch_logs(patch), patch)
     area = tiles_area(patch)
     fused = fuse(clip_to_area(obs, area, cfg.fuse), cfg.fuse) if area is not None else []
 
