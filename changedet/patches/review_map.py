@@ -80,6 +80,8 @@ class ReviewMapConfig:
     coord_decimals: int = 2  # centimetres: the map's geometry is no finer
     picture_px: int = 360  # width of the picture in a patch's popup
     popup_max_px: int = 520
+    popup_max_height_px: int = 420  # taller popups scroll (CSS on the content: the picture loads after the popup
+    #                                 is laid out, so Leaflet's own maxHeight misses it); the picture is ~360 px
     review: ReviewConfig = field(default_factory=ReviewConfig)  # frames (margin) and colours of the pictures
 
 
@@ -160,7 +162,8 @@ def _popup(p: Patch, picture: str, cfg: ReviewMapConfig) -> str:
     reasons = "".join(f"<li>{e(str(r))}</li>" for r in p.reasons) or "<li><em>not vetted yet</em></li>"
     rules = (p.provenance.get("vet") or {}).get("rule_set")
     href = e(quote(picture))
-    return (f'<div class="patch-popup" data-patch="{e(p.patch_id)}"><b>patch <code>{e(p.patch_id)}</code></b> '
+    return (f'<div class="patch-popup" data-patch="{e(p.patch_id)}" '
+            f'style="max-height: {cfg.popup_max_height_px}px; overflow-y: auto"><b>patch <code>{e(p.patch_id)}</code></b> '
             f'<span class="status status-{e(p.status)}">{e(p.status)}</span><br>'
             f"confidence {p.confidence:.3f}, support {e(str(p.provenance.get('support')))}, {e(counts)}, "
             f"{len(p.tiles)} tile(s)" + (f", vetted with {e(str(rules))}" if rules else "")

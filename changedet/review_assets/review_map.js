@@ -56,7 +56,7 @@
   }, onEachFeature: function (f, layer) {
     var pid = f.properties.patch;
     if (pid) {
-      layer.bindPopup(popups[pid], {maxWidth: st.popup_max, autoPan: false});
+      layer.bindPopup(popups[pid], {maxWidth: st.popup_max, autoPan: true});
       layer.on("popupopen", function () { document.body.setAttribute("data-popup", pid); });
       (patchLayers[pid] = patchLayers[pid] || []).push(layer);
     }
@@ -89,7 +89,7 @@
   function swatches(rows, fmt) {
     return rows.map(function (r) { return '<i style="background:' + esc(r[1]) + '"></i>' + esc(fmt(r)); }).join("<br>");
   }
-  control("topleft", "map-title", "<b>" + esc(document.title) + "</b><br>" + data.patches.length +
+  control("bottomright", "map-title", "<b>" + esc(document.title) + "</b><br>" + data.patches.length +
           " patch(es); region-frame metres, click an operation to see its patch");
   var lg = data.legend;
   var bins = lg.evidence.map(function (r, i) { return [i, r[0], r[1]]; });
