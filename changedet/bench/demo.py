@@ -243,9 +243,10 @@ def _results(res: DemoResult, scenario, detected_after: list[set[int]], cfg: Dem
         review_index, review_note = None, ""
         if patches:
             try:
-                from changedet.patches.review import render_review
+                from changedet.patches.review_map import render_review_and_maps
 
-                review_index = render_review(store, cfg.region, None, res.out / "review")
+                # the pictures, their index and the review map (map.html, linked from the index)
+                review_index, _ = render_review_and_maps(store, cfg.region, None, res.out / "review")
             except Exception as e:  # noqa: BLE001 - the demo reports the pictures it could not draw and goes on
                 review_note = f"review pages not drawn ({type(e).__name__}: {e})"
     truth, ignore = metrics.truth_tiles(scenario.records)
