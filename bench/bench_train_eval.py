@@ -12,7 +12,8 @@ ones (paper Table 4, on the rotation set) and the PGMapNet ones (its paper's Tab
 reads the SD map and the memory, not the biased HD prior, so its rows do not depend on the bias).
 A model's checkpoint is ``<checkpoint-dir>/<name>_tiny.pt`` and must hold that model; ``--checkpoint
 LABEL=MODEL:PATH`` adds a row LABEL for another checkpoint of MODEL (e.g. the paper-recipe PriorMaskMap
-beside the shipped nightly one).
+beside the shipped nightly one); a LABEL that names a row of --models replaces its network, so
+``--checkpoint noprior=dense:data/dense.pt`` scores the dense perception network as the no-prior row.
 
     .venv/bin/python -m bench.bench_train_eval [--frames 160] [--biases mixed,addition,...]
         [--models copy-prior,noprior,hrmapnet,priormaskmap] [--checkpoint-dir models/weights] [--json-out F]
@@ -144,7 +145,8 @@ def main() -> None:
             results["sets"][bias][name] = {"row": summary_row(res), "full": res}
             if model is not None:
                 results["frames_per_s"].setdefault(name, []).append(res["frames_per_s"])
-            if (name == "priormaskmap" or name in labels) and bias in ("mixed", "rotation", "clean"):
+            has_pace = getattr(model, "pace", None) is not None  # not the baselines, PGMapNet or the dense net
+            if (name == "priormaskmap" or name in labels) and has_pace and bias in ("mixed", "rotation", "clean"):
                 results["pace_iou"].setdefault(name, {})[bias] = pace_iou(model, fs)
             print(f"[{bias}] {name}: {results['sets'][bias][name]['row']}", flush=True)
 

@@ -7,7 +7,9 @@ config only, a few MB), the loss CSV and loss-curve PNG beside them, the resume 
 writes ``<out>.json``: config, data, steps, seed, validation mAP, training time.
 
 The model is any name of changedet.frames.model_zoo (PriorMaskMap and its Table 4 ablations, the baselines,
-PGMapNet and its Table 2 ablations); the checkpoint's meta records it ("model", "family", "range").
+PGMapNet and its Table 2 ablations, the dense perception network "dense"); the checkpoint's meta records it
+("model", "family", "range"). The dense network trains on the same frames with its dense losses
+(models.dense_losses) and reads only their sensor.
 PGMapNet trains on the same cached frames (on its range's grid) with its SD-map and memory rasters
 made at batch time (changedet.synth.pg_inputs: jittered SD, simulated memory) and its own loss.
 """
@@ -39,6 +41,7 @@ from changedet.sensor.randomize import SensorRandomization
 from changedet.synth.dataset import DatasetConfig, NightlyPriorMix, build_split, validation_maps
 from changedet.synth.pg_inputs import PGInputConfig, build_pg_split
 from changedet.synth.style import StyleConfig
+from models.config import ModelConfig
 from models.losses import pace_stage_losses
 from models.priormaskmap import PACEStage
 from models.train import TrainConfig, config_to_dict, plot_losses, read_checkpoint, save_weights, train
@@ -162,10 +165,10 @@ def run_training(config: str = "tiny", variant: str = "priormaskmap", out: Path 
         model_cfg = spec.cfg
         model.train()
     pg = is_pgmapnet(model)
-    if pace_labels is not None and not pg:
+    if pace_labels is not None and isinstance(model_cfg, ModelConfig):  # PACE's labels: PriorMaskMap's family
         model.cfg = model_cfg = dataclasses.replace(model.cfg, pace_tolerance_cells=pace_labels[0],
                                                     pace_ignore_cells=pace_labels[1], pace_err_weight=pace_labels[2])
-    if stage == "pace" and (pg or model_cfg.variant != "priormaskmap"):
+    if stage == "pace" and (not isinstance(model_cfg, ModelConfig) or model_cfg.variant != "priormaskmap"):
         raise ValueError(f"--stage pace trains PriorMaskMap's PACE; {spec.name} has none")
     t0 = time.perf_counter()
     if pg:
@@ -185,7 +188,7 @@ def run_training(config: str = "tiny", variant: str = "priormaskmap", out: Path 
     plot_losses(paths["csv"], paths["png"])
     meta = {
         "config": config, "model": spec.name, "family": spec.family,
-        "variant": spec.family if pg else model_cfg.variant,
+        "variant": model_cfg.variant if isinstance(model_cfg, ModelConfig) else spec.family,
         "range": model_cfg.range_name if pg else "60x30", "model_config": config_to_dict(model_cfg),
         "train_config": config_to_dict(train_cfg),
         "stage": stage,

@@ -28,12 +28,14 @@ CV_SHIFT_BITS = 4  # OpenCV sub-pixel bits for the direction lines (1/16 cell, a
 def class_labels(gt_raster: torch.Tensor, gt: list[dict], cfg: DenseConfig, grid: BEVGrid = DEFAULT_GRID
                  ) -> torch.Tensor:
     """gt_raster (B, 3, H, W) {0, 1} 1-cell lines, gt: B dicts {"labels": (K,), "pts": (K, P, 2) normalised}
-    -> (B, 3, H, W) float {0, 1}: the line classes dilated to line_label_cells, the crossing class filled."""
+    -> (B, 3, H, W) float {0, 1}: the line classes dilated to line_label_cells, the crossing class filled (its
+    outline as gt_raster draws it, not dilated)."""
     k = cfg.line_label_cells
     lines = F.max_pool2d(gt_raster.float(), k, stride=1, padding=k // 2) if k > 1 else gt_raster.float()  # (B, 3, H, W)
     filled = torch.from_numpy(np.stack([crossing_fill(g, cfg, grid) for g in gt])).to(lines)  # (B, H, W)
     out = lines.clone()
-    out[:, cfg.crossing_class] = torch.maximum(filled, lines[:, cfg.crossing_class])
+    # the crossing's own outline undilated: a dilated one would grow the area by a cell all round
+    out[:, cfg.crossing_class] = torch.maximum(filled, gt_raster[:, cfg.crossing_class].float())
     return out
 
 

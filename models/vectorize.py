@@ -18,16 +18,19 @@ Dividers and boundaries, per class:
      field there (the field's axis averaged over `field_radius` cells around the junction); best
      pairs first, the others end at the junction;
   5. each chain of paired branches is one line (cell centres in ego metres), kept when at least
-     `min_line_length_m` long, resampled to num_points by arc length.
-Crossings: connected components of cells above `crossing_threshold` of at least `min_crossing_cells`,
-each as its minimum-area oriented rectangle (grown by one cell: the cells' extent, not their
-centres), a closed ring (first == last point) resampled to num_points.
+     `min_line_length_m` long, given whole and cut into equal pieces of the `line_hypotheses` lengths
+     at lower scores (HD maps store lines in pieces), each resampled to num_points by arc length.
+Crossings: connected components of cells above `crossing_threshold` of at least `min_crossing_cells`
+(a component that fills less than `crossing_fill_min` of its rectangle is several crossings touching:
+split by erosion), each as its minimum-area oriented rectangle (grown by one cell: the cells' extent,
+not their centres), a closed ring (first == last point) resampled to num_points.
 Score of an element: the mean probability of its class over its cells (the skeleton cells of a
 line, the component of a crossing), so the chamfer-AP ranks confident elements first.
 """
 
 from __future__ import annotations
 
+import itertools
 from dataclasses import dataclass
 
 import cv2
@@ -54,9 +57,25 @@ class VectorizeConfig:
     field_radius: int = 2  # ours: cells around a junction whose direction field gives its axis
     field_weight: float = 0.5  # ours: weight of the field's agreement beside the branches' collinearity
     min_line_length_m: float = 1.5  # ours: shorter lines are dropped (5 cells)
+    # ours: HD maps store lines in pieces that the paint does not show (AV2 dividers: median 10-15 m; training
+    # worlds: changedet.synth.segments), and a line as long as the frame matches no piece of it. So each traced
+    # line is given as several hypotheses, (piece length m, score factor): 0 = the whole line; a length = the
+    # line cut into equal pieces of about that length, each scored the line's score x the factor (ranked below
+    # the whole lines, so they add recall where the whole line matched no piece)
+    line_hypotheses: tuple[tuple[float, float], ...] = ((0.0, 1.0), (12.0, 0.5), (6.0, 0.25))
     min_crossing_cells: int = 40  # ours: smaller crossing components are dropped (3.6 m^2)
+    # ours: a crossing component that fills less of its rectangle than this is several crossings touching (the
+    # four of a junction meet at their corners in AV2 maps): it is eroded up to split_erode_cells cells until it
+    # falls apart, and its cells go to the nearest part
+    crossing_fill_min: float = 0.75
+    split_erode_cells: int = 2
+    # ours: a component that erosion does not split (the four crossings of a junction share their corner
+    # squares: a ring) is read along its skeleton, cut at its corners (OpenCV approxPolyDP with this tolerance,
+    # cells), one rectangle per straight side: as wide as the component there, as long as the side plus a
+    # half width at each end (each crossing of a junction reaches over the shared corner)
+    corner_tolerance_cells: float = 3.0
     num_points: int = 20  # MapTR: 20 points per vector
-    max_elements: int = 100  # ours: at most this many elements per frame, best score first
+    max_elements: int = 150  # ours: at most this many elements per frame, best score first (hypotheses included)
 
 
 DEFAULT_VECTORIZE = VectorizeConfig()
@@ -259,6 +278,25 @@ def trace_lines(prob: np.ndarray, direction: np.ndarray, cfg: VectorizeConfig = 
         return []
     sizes = np.bincount(lab.ravel())
     mask = (sizes >= cfg.min_line_cells)[lab] & mask
+    w = prob.shape[1]
+    out = []
+    for chain in skeleton_chains(mask, prob, direction, cfg):
+        rc = _rc(chain, w)
+        xy = grid.pixel_to_ego(np.stack([rc[:, 1] + 0.5, rc[:, 0] + 0.5], axis=-1))  # (N, 2) cell centres
+        if len(xy) < 2 or np.linalg.norm(np.diff(xy, axis=0), axis=1).sum() < cfg.min_line_length_m:
+            continue
+        score = float(prob.ravel()[np.asarray(chain)].mean())
+        for piece_m, factor in cfg.line_hypotheses:
+            pieces = cut_pieces(xy, piece_m if piece_m > 0 else None)
+            if piece_m > 0 and len(pieces) == 1:
+                continue  # the line is no longer than the piece: the whole-line hypothesis has it
+            out += [(resample_polyline(p, cfg.num_points), score * factor) for p in pieces]
+    return out
+
+
+def skeleton_chains(mask: np.ndarray, prob: np.ndarray, direction: np.ndarray, cfg: VectorizeConfig) -> list[list[int]]:
+    """mask (H, W) bool, prob (H, W), direction (2, H, W) -> the through-lines of the mask's skeleton as lists of
+    flat cell indices (module docstring, steps 2-4)."""
     skel = skeletonize(mask)
     adj = _neighbours(skel)
     if not adj:
@@ -273,16 +311,24 @@ def trace_lines(prob: np.ndarray, direction: np.ndarray, cfg: VectorizeConfig = 
             keep.append(br)
     keep, node_id = _merge_bridged_junctions(keep, node_id, adj, cfg.bridge_cells)
     pairs = _pair_at_junctions(keep, node_id, adj, direction, prob, cfg)
-    w = prob.shape[1]
-    out = []
-    for chain in _chains(keep, pairs):
-        rc = _rc(chain, w)
-        xy = grid.pixel_to_ego(np.stack([rc[:, 1] + 0.5, rc[:, 0] + 0.5], axis=-1))  # (N, 2) cell centres
-        if len(xy) < 2 or np.linalg.norm(np.diff(xy, axis=0), axis=1).sum() < cfg.min_line_length_m:
-            continue
-        score = float(prob.ravel()[np.asarray(chain)].mean())
-        out.append((resample_polyline(xy, cfg.num_points), score))
-    return out
+    return _chains(keep, pairs)
+
+
+def cut_pieces(xy: np.ndarray, piece_m: float | None) -> list[np.ndarray]:
+    """(N, 2) polyline -> round(length / piece_m) pieces (N_i, 2) of equal arc length (the whole line when that
+    is at most 1, or piece_m is None); neighbouring pieces share their cut point."""
+    seg = np.linalg.norm(np.diff(xy, axis=0), axis=1)
+    s = np.concatenate([[0.0], np.cumsum(seg)])  # (N,)
+    n = 1 if piece_m is None else max(1, round(float(s[-1]) / piece_m))
+    if n == 1:
+        return [xy]
+    cuts = np.linspace(0.0, s[-1], n + 1)
+    pieces = []
+    for a, b in itertools.pairwise(cuts):
+        inner = (s > a) & (s < b)
+        ends = [np.array([np.interp(t, s, xy[:, 0]), np.interp(t, s, xy[:, 1])]) for t in (a, b)]
+        pieces.append(np.vstack([ends[0], xy[inner], ends[1]]))
+    return pieces
 
 
 def crossing_polygons(prob: np.ndarray, cfg: VectorizeConfig = DEFAULT_VECTORIZE, grid: BEVGrid = DEFAULT_GRID
@@ -295,13 +341,71 @@ def crossing_polygons(prob: np.ndarray, cfg: VectorizeConfig = DEFAULT_VECTORIZE
     for k in range(1, n):
         if stats[k, cv2.CC_STAT_AREA] < cfg.min_crossing_cells:
             continue
-        rows, cols = np.nonzero(lab == k)
-        centre, (rw, rh), ang = cv2.minAreaRect(np.stack([cols, rows], axis=-1).astype(np.float32))
-        corners = cv2.boxPoints((centre, (rw + 1.0, rh + 1.0), ang)).astype(np.float64)  # (4, 2) col, row
-        ring = grid.pixel_to_ego(corners + 0.5)  # pixel centre of cell (r, c) is (c + 0.5, r + 0.5)
-        ring = np.concatenate([ring, ring[:1]], axis=0)
-        out.append((resample_polyline(ring, cfg.num_points), float(prob[rows, cols].mean())))
+        comp = lab == k
+        rects = []
+        for part in _split_touching(comp, cfg):
+            rows, cols = np.nonzero(part)
+            if len(rows) < cfg.min_crossing_cells:
+                continue
+            rect = _cell_rect(rows, cols)
+            if len(rows) < cfg.crossing_fill_min * rect[1][0] * rect[1][1]:
+                rects += [(r, part) for r in _side_rects(part, prob, cfg)]
+            else:
+                rects.append((rect, part))
+        for rect, part in rects:
+            rows, cols = np.nonzero(part)
+            corners = cv2.boxPoints(rect).astype(np.float64)  # (4, 2) col, row
+            ring = grid.pixel_to_ego(corners + 0.5)  # pixel centre of cell (r, c) is (c + 0.5, r + 0.5)
+            ring = np.concatenate([ring, ring[:1]], axis=0)
+            out.append((resample_polyline(ring, cfg.num_points), float(prob[rows, cols].mean())))
     return out
+
+
+def _cell_rect(rows: np.ndarray, cols: np.ndarray) -> tuple:
+    """Cells (N,) rows and cols -> OpenCV rotated rect ((col, row) centre, (w, h), angle) of their extent (the
+    minimum-area rectangle of the cell centres grown by one cell)."""
+    centre, (rw, rh), ang = cv2.minAreaRect(np.stack([cols, rows], axis=-1).astype(np.float32))
+    return centre, (rw + 1.0, rh + 1.0), ang
+
+
+def _side_rects(part: np.ndarray, prob: np.ndarray, cfg: VectorizeConfig) -> list[tuple]:
+    """(H, W) bool a ring or band of crossings -> OpenCV rotated rects, one per straight side of its skeleton."""
+    w = part.shape[1]
+    half = ndimage.distance_transform_edt(part)  # (H, W) cells to the nearest outside cell: about a half width
+    rects = []
+    for chain in skeleton_chains(part, prob, np.zeros((2,) + part.shape, np.float32), cfg):
+        rc = _rc(chain, w)
+        closed = chain[0] == chain[-1] and len(chain) > 3
+        cr = np.stack([rc[:, 1], rc[:, 0]], axis=-1).astype(np.float32).reshape(-1, 1, 2)
+        poly = cv2.approxPolyDP(cr[:-1] if closed else cr, cfg.corner_tolerance_cells, closed).reshape(-1, 2)
+        verts = np.vstack([poly, poly[:1]]) if closed else poly
+        for p, q in zip(verts[:-1].astype(np.float64), verts[1:].astype(np.float64)):
+            length = float(np.hypot(*(q - p)))
+            t = np.linspace(0.0, 1.0, max(2, int(length)))[:, None]
+            on = np.round(p + t * (q - p)).astype(int)  # (n, 2) col, row cells along the side
+            hw = float(np.median(half[on[:, 1], on[:, 0]]))
+            if length < 2.0 * hw:  # a cut corner of the ring, shorter than the band is wide: no crossing of its own
+                continue
+            ang = float(np.degrees(np.arctan2(q[1] - p[1], q[0] - p[0])))
+            rects.append((tuple((0.5 * (p + q)).tolist()), (length + 2.0 * hw, 2.0 * hw), ang))
+    return rects
+
+
+def _split_touching(comp: np.ndarray, cfg: VectorizeConfig) -> list[np.ndarray]:
+    """(H, W) bool one crossing component -> its parts (H, W) bool: itself when it fills its rectangle, else
+    the parts an erosion of up to split_erode_cells cells leaves, each grown back to the cells nearest it."""
+    rows, cols = np.nonzero(comp)
+    (_, (rw, rh), _) = _cell_rect(rows, cols)
+    if len(rows) >= cfg.crossing_fill_min * rw * rh:
+        return [comp]
+    for k in range(1, cfg.split_erode_cells + 1):
+        core = ndimage.binary_erosion(comp, iterations=k)
+        lab, n = ndimage.label(core, structure=np.ones((3, 3)))
+        if n >= 2:
+            _, (ir, ic) = ndimage.distance_transform_edt(lab == 0, return_indices=True)
+            nearest = lab[ir, ic]  # (H, W) the part of the nearest core cell
+            return [comp & (nearest == j) for j in range(1, n + 1)]
+    return [comp]
 
 
 def vectorize(probs: np.ndarray, direction: np.ndarray, cfg: VectorizeConfig = DEFAULT_VECTORIZE,

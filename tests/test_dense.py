@@ -22,7 +22,7 @@ from models.dense_config import DenseConfig, tiny
 from models.dense_losses import class_labels, dense_losses, direction_labels
 from models.evaluator import chamfer_pairs, resample_lines
 from models.priormaskmap import postprocess
-from models.synthetic import SynthConfig, synthetic_batch
+from models.synthetic import synthetic_batch
 from models.train import save_weights
 from models.vectorize import VectorizeConfig, vectorize
 
@@ -31,6 +31,7 @@ LINE_P = 0.9  # probability painted on a drawn element's cells
 SMALL = DenseConfig(embed_dim=16, stem_channels=8, encoder_blocks=1, head_channels=8, head_layers=1)
 OVERFIT_STEPS = 50
 OVERFIT_LR = 5e-3
+WHOLE = VectorizeConfig(line_hypotheses=((0.0, 1.0),))  # each line once, whole (no piece hypotheses)
 
 
 def _chamfer(a: np.ndarray, b: np.ndarray) -> float:
@@ -64,24 +65,24 @@ def _line(x0, y0, x1, y1, n=20):
 
 def test_vectorizer_recovers_a_straight_line():
     vecs = [(0, _line(-20.0, 2.0, 20.0, 4.0))]
-    _assert_recovered(vecs, vectorize(*_dense_inputs(vecs)))
+    _assert_recovered(vecs, vectorize(*_dense_inputs(vecs), WHOLE))
 
 
 def test_vectorizer_recovers_a_curve():
     t = np.linspace(-0.6, 0.6, 20)
     arc = np.stack([40.0 * np.sin(t), 40.0 * (1 - np.cos(t)) - 6.0], axis=-1)  # radius 40 m
     vecs = [(2, arc)]
-    _assert_recovered(vecs, vectorize(*_dense_inputs(vecs)))
+    _assert_recovered(vecs, vectorize(*_dense_inputs(vecs), WHOLE))
 
 
 def test_vectorizer_keeps_two_parallel_lines_three_metres_apart():
     vecs = [(0, _line(-25.0, -1.5, 25.0, -1.5)), (0, _line(-25.0, 1.5, 25.0, 1.5))]
-    _assert_recovered(vecs, vectorize(*_dense_inputs(vecs)))
+    _assert_recovered(vecs, vectorize(*_dense_inputs(vecs), WHOLE))
 
 
 def test_vectorizer_follows_two_lines_through_their_junction():
     vecs = [(0, _line(-25.0, 0.0, 25.0, 0.0)), (0, _line(-12.0, -12.0, 12.0, 12.0))]
-    _assert_recovered(vecs, vectorize(*_dense_inputs(vecs)))
+    _assert_recovered(vecs, vectorize(*_dense_inputs(vecs), WHOLE))
 
 
 def test_vectorizer_recovers_a_crossing_rectangle():
@@ -89,9 +90,35 @@ def test_vectorizer_recovers_a_crossing_rectangle():
     u, v = np.array([np.cos(a), np.sin(a)]), np.array([-np.sin(a), np.cos(a)])
     corners = np.array([5.0, 1.0]) + np.array([[-2, -6], [2, -6], [2, 6], [-2, 6], [-2, -6]]) @ np.stack([u, v])
     vecs = [(1, corners)]
-    dets = vectorize(*_dense_inputs(vecs))
+    dets = vectorize(*_dense_inputs(vecs), WHOLE)
     _assert_recovered(vecs, dets)
     assert np.allclose(dets[0][1][0], dets[0][1][-1])  # closed ring, as the ground truth
+
+
+def test_vectorizer_splits_the_crossing_ring_of_a_junction():
+    """Four crossings around a junction that share their corner squares (as AV2 draws them) -> four rectangles."""
+    def rect(x0, x1, y0, y1):
+        return np.array([[x0, y0], [x1, y0], [x1, y1], [x0, y1], [x0, y0]])
+
+    vecs = [(1, rect(8.0, 11.0, -9.0, 9.0)), (1, rect(-11.0, -8.0, -9.0, 9.0)),
+            (1, rect(-11.0, 11.0, 6.0, 9.0)), (1, rect(-11.0, 11.0, -9.0, -6.0))]
+    dets = vectorize(*_dense_inputs(vecs), WHOLE)
+    assert len(dets) == 4
+    for _, p in vecs:
+        assert min(_chamfer(p, q) for _, q, _ in dets) < 2 * CHAMFER_M
+
+
+def test_long_lines_also_come_in_pieces_at_lower_scores():
+    vecs = [(0, _line(-28.0, 2.0, 28.0, 2.0))]
+    dets = vectorize(*_dense_inputs(vecs))  # default hypotheses: whole, ~12 m pieces, ~6 m pieces
+    scores = sorted({round(s, 6) for _, _, s in dets}, reverse=True)
+    assert scores == pytest.approx([LINE_P, LINE_P * 0.5, LINE_P * 0.25])
+    assert [round(s, 6) for _, _, s in dets] == sorted([round(s, 6) for _, _, s in dets], reverse=True)
+    whole = [q for _, q, s in dets if s == pytest.approx(LINE_P)]
+    assert len(whole) == 1 and _chamfer(whole[0], vecs[0][1]) < CHAMFER_M
+    pieces = [q for _, q, s in dets if s == pytest.approx(LINE_P * 0.5)]
+    assert len(pieces) == 5  # 56 m in pieces of about 12 m
+    assert all(np.linalg.norm(np.diff(q, axis=0), axis=1).sum() == pytest.approx(55.7 / 5, abs=0.6) for q in pieces)
 
 
 def test_vectorizer_drops_specks_and_empty_rasters():
@@ -151,7 +178,7 @@ def test_dense_losses_fall_on_an_overfit_of_two_frames():
         opt.zero_grad()
         losses["total"].backward()
         opt.step()
-    last = {k: float(v) for k, v in dense_losses(net(batch), batch, SMALL).items()}
+    last = {k: float(v.detach()) for k, v in dense_losses(net(batch), batch, SMALL).items()}
     assert last["total"] < 0.5 * first["total"], (first, last)
     for k in ("focal", "dice", "dir"):
         assert last[k] < first[k], (k, first[k], last[k])

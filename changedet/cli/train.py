@@ -11,13 +11,14 @@ from changedet.cli.app import app, echo_json, fail, usage
 
 # ---- training and the model benchmark (issue 5) ----
 
-TRAIN_MODELS = ("priormaskmap", "hrmapnet", "noprior", "pgmapnet")
+TRAIN_MODELS = ("priormaskmap", "hrmapnet", "noprior", "pgmapnet", "dense")
 
 
 @app.command("train")
 def train_cmd(
     config: str = typer.Option("tiny", "--config", help="Model config: tiny | paper."),
-    model: str = typer.Option("priormaskmap", "--model", help="priormaskmap | hrmapnet | noprior | pgmapnet, or an "
+    model: str = typer.Option("priormaskmap", "--model", help="priormaskmap | hrmapnet | noprior | pgmapnet | dense "
+                              "(the dense perception network, sensor only), or an "
                               "ablation: priormaskmap-{novec,noscp,nocrm}, pgmapnet-{nosd,nomem,nossm,noanchor} (combinable)."),
     out: Path = typer.Option(..., "--out", help="Checkpoint to write (weights + config; JSON, loss CSV/PNG beside)."),
     no_vector_prior: bool = typer.Option(False, "--no-vector-prior", help="PriorMaskMap ablation: no DPQG vector prior."),
