@@ -135,7 +135,7 @@ def import_cmd(fmt: str = typer.Argument(..., metavar="FORMAT",
     if fmt not in IMPORT_FORMATS:
         fail(f"unknown import format {fmt!r}; expected one of {', '.join(IMPORT_FORMATS)}")
     if crs is not None and crs not in NEW_REGION_FRAMES:
-        fail(f"--crs must be one of {', '.join(NEW_REGION_FRAMES)}, got {crs!r}")
+        usage(f"--crs must be one of {', '.join(NEW_REGION_FRAMES)}, got {crs!r}")
     if lenient and fmt != "opendrive":
         usage(f"--lenient applies to opendrive imports only, got format {fmt}")
     if hd_world and fmt != "osm":
@@ -385,10 +385,14 @@ def sql_cmd(query: Optional[str] = typer.Argument(None, help="One SELECT stateme
         usage("give either a SELECT query or --named NAME "
              f"(named queries: {', '.join(n for n in sql_files.query_names() if not n.startswith('evidence_'))})")
     if named is not None:
+        known = [n for n in sql_files.query_names() if not n.startswith("evidence_")]
+        if named not in sql_files.query_names():
+            usage(f"unknown named query {named!r}; named queries: {', '.join(known)}")
         try:
             query = sql_files.query(named)
         except (FileNotFoundError, ValueError) as e:
             fail(str(e))
+        _check_named_params(named, query, len(param))
 
     def num(v: str):
         for t in (int, float):
@@ -409,6 +413,22 @@ def sql_cmd(query: Optional[str] = typer.Argument(None, help="One SELECT stateme
 
 
 
+
+
+NAMED_PARAMS_LINE = "-- Parameters:"  # how a named query's file names its $1..$n (sql/queries/*.sql)
+
+
+def _check_named_params(name: str, query: str, given: int) -> None:
+    """A usage error when a named query with positional placeholders ($1..$n) gets another number of --param."""
+    import re
+
+    wanted = max((int(n) for n in re.findall(r"\$(\d+)", query)), default=0)
+    if wanted == 0 or wanted == given:
+        return
+    names = next((ln.removeprefix(NAMED_PARAMS_LINE).strip().rstrip(".") for ln in query.splitlines()
+                  if ln.startswith(NAMED_PARAMS_LINE)), "")
+    usage(f"named query {name} takes {wanted} --param value(s)" + (f" ({names})" if names else "")
+          + f", got {given}")
 
 
 # ---- store maintenance: content checksum (issue 9: reliability) ----

@@ -142,8 +142,9 @@ def make_scenario(prior: list[MapElement], lanes: list[Lane], region: Region, ba
                   cfg: SimulateConfig = SimulateConfig()) -> Scenario:
     """The true world (prior + changes) and the drive plan; see the module docstring."""
     if not lanes:
-        raise ValueError(f"region {region.name}: no lane graph to drive on; import a source with lanes "
-                         f"(av2, lanelet2, or an OSM-generated world)")
+        raise ValueError(f"region {region.name}: no lane graph to drive on (an OSM import stores roads only); "
+                         f"import a source with lanes (av2, lanelet2, opendrive) or a drivable world generated "
+                         f"from OSM: `changedet import osm SRC --hd-world --region {region.name}`")
     if not prior:
         raise ValueError(f"region {region.name}: the prior map is empty")
     true_elements, records = apply_world_changes(prior, cfg.n_changes, np.random.default_rng([cfg.seed, 0]),
