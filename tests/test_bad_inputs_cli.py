@@ -13,7 +13,9 @@ line on stderr naming what is wrong, the exit code (1 failure, 2 usage), and the
 from __future__ import annotations
 
 import json
+import re
 import shutil
+from pathlib import Path
 
 import pytest
 from cli_run import run_cli
@@ -139,3 +141,17 @@ def test_patch_steps_refused_in_one_line(capsys, tmp_path, patch_db):
     _refused(capsys, ["patches", "resolve", "--db", patch_db, "Pnope", "--keep", "ours"], 1, "Pnope")
     _refused(capsys, ["patches", "resolve", "--db", patch_db, pid, "--keep", "neither"], USAGE, "--keep")
     assert checksum(patch_db) == before
+
+
+BAD_INPUTS_DOC = Path(__file__).resolve().parent.parent / "docs" / "bad_inputs.md"
+MIN_DOC_CASES = 60  # issue 29's target for the bad-input suite
+SUITE = re.compile(r"`(tests/test_\w+\.py)`")
+
+
+def test_the_bad_inputs_doc_lists_the_cases_and_their_suites_exist():
+    text = BAD_INPUTS_DOC.read_text()
+    rows = [ln for ln in text.splitlines() if ln.startswith("| ") and not ln.startswith("| input")]
+    assert len(rows) >= MIN_DOC_CASES, f"docs/bad_inputs.md lists {len(rows)} cases"
+    root = BAD_INPUTS_DOC.parent.parent
+    for suite in set(SUITE.findall(text)):
+        assert (root / suite).is_file(), f"docs/bad_inputs.md names {suite}, which does not exist"
