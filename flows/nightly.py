@@ -159,7 +159,7 @@ def default_out() -> Path:
 @flow(name="nightly", persist_result=False)
 def nightly(db: str, logs: str, runner: str = "thread", workers: int | None = None, address: str | None = None,
             auto_apply: bool = False, frames: str = "model", model: str | None = None, out: str | None = None,
-            seed: int = 0, wait_s: float | None = None, window: int | None = None) -> dict:
+            seed: int = 0, wait_s: float | None = None, window: int | None = None, backend: str = "torch") -> dict:
     """One nightly run over the logs folder; returns the run report (also written to `out`).
 
     wait_s: how long to wait for another process holding the store (None: fail at once when it is a
@@ -174,7 +174,8 @@ def nightly(db: str, logs: str, runner: str = "thread", workers: int | None = No
         disc = night.discover_logs(store, logs)
         regions = sorted({p.region for p in disc.pending})
         # a region with no HD map yet is mapped from PGMapNet's vectors unless --model says otherwise
-        source = make_source(frames, model_for_run(frames, model, any(store.is_bootstrap(r) for r in regions)), seed)
+        source = make_source(frames, model_for_run(frames, model, any(store.is_bootstrap(r) for r in regions)), seed,
+                             backend)
         config = night.NightConfig.for_source(source.name, auto_apply=auto_apply)  # decisions fit the source's noise
         if isinstance(source, ModelFrameSource):
             source.check()  # a missing checkpoint fails the run before any log is touched
@@ -217,7 +218,9 @@ def nightly(db: str, logs: str, runner: str = "thread", workers: int | None = No
         timings["export"] = time.perf_counter() - t
     timings["total"] = time.perf_counter() - t_start
     run = {"started_at": started.isoformat(timespec="seconds"), "db": str(db), "logs": str(logs), "runner": runner,
-           "workers": workers, "frames": frames, "vectors": source.vectors, "auto_apply": auto_apply, "out": str(out_dir)}
+           "workers": workers, "frames": frames, "vectors": source.vectors,
+           "backend": backend if isinstance(source, ModelFrameSource) else None, "auto_apply": auto_apply,
+           "out": str(out_dir)}
     report = night.build_report(run, disc, outcomes, reg_reports, timings)
     json_path, md_path = night.write_report(report, out_dir)
     report["run"]["report_files"] = [str(json_path), str(md_path)]
@@ -238,15 +241,17 @@ def _patch_tiles(store, patch_id: str) -> list[int]:
 def run_nightly(db: str | Path, logs: str | Path, runner: str = "thread", workers: int | None = None,
                 address: str | None = None, auto_apply: bool = False, frames: str = "model",
                 model: str | Path | None = None, out: str | Path | None = None, seed: int = 0,
-                wait_s: float | None = None, window: int | None = None) -> dict:
+                wait_s: float | None = None, window: int | None = None, backend: str = "torch") -> dict:
     """Run the nightly flow once (a temporary Prefect server starts when none is configured).
+
+    backend: the network's inference path (`InferConfig.backend`: torch, the reference; onnx; onnx-int8).
 
     StoreLockedError (naming the holder) when another process holds the store: at once for a writer,
     or after `wait_s` seconds of retrying; raised before Prefect starts."""
     make_task_runner(runner, workers, address)  # an unknown runner / missing extra fails before Prefect starts
     if merge_window(workers, window) < 1:
         raise ValueError(f"merge window must be at least 1 log, got {window}")
-    source = make_source(frames, model, seed)
+    source = make_source(frames, model, seed, backend)
     if isinstance(source, ModelFrameSource):
         source.check()
     # The lock, before Prefect's start-up: a second writer hears who writes in a moment. The flow opens the
@@ -255,7 +260,7 @@ def run_nightly(db: str | Path, logs: str | Path, runner: str = "thread", worker
     guard_temporary_server()  # a temporary server dies with this process, even after kill -9
     return nightly(db=str(db), logs=str(logs), runner=runner, workers=workers, address=address,
                    auto_apply=auto_apply, frames=frames, model=None if model is None else str(model),
-                   out=None if out is None else str(out), seed=seed, wait_s=wait_s, window=window)
+                   out=None if out is None else str(out), seed=seed, wait_s=wait_s, window=window, backend=backend)
 
 
 __all__ = ["MERGE_WINDOW", "MERGE_WINDOW_PER_WORKER", "FlowLocal", "merge_window", "nightly", "process_log_task",

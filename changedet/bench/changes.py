@@ -38,7 +38,7 @@ import shapely
 
 from changedet.bench import metrics as M
 from changedet.decide import MODEL_DECISION, DecisionConfig, default_decision
-from changedet.frames.network import ModelFrameSource
+from changedet.frames.network import InferConfig, ModelFrameSource
 from changedet.frames.pg_source import PG_SPEC, PGFrameSource, parse_pg_spec
 from changedet.frames.snapshot import PriorSnapshot
 from changedet.frames.sources import make_source
@@ -190,31 +190,33 @@ def _states(store: MapStore, region: str, which: tuple[str, ...]) -> set[int]:
     return {s["tile_id"] for s in tile_states(store, region) if s["state"] in which}
 
 
-def vector_source(frames: str, vectors: str, checkpoint: str | Path | None = None, seed: int = 0):
+def vector_source(frames: str, vectors: str, checkpoint: str | Path | None = None, seed: int = 0,
+                  backend: str = "torch"):
     """(frame source, name of the vector source) for `frames` ("model" | "oracle") and `vectors`
-    ("priormaskmap" | "pgmapnet" | "pgmapnet:PATH"); ValueError for an unknown or impossible choice."""
+    ("priormaskmap" | "pgmapnet" | "pgmapnet:PATH"), the network on inference path `backend`
+    (`InferConfig.backend`); ValueError for an unknown or impossible choice."""
     pg = parse_pg_spec(vectors)
     if pg is None and vectors != "priormaskmap":
         raise ValueError(f"--vectors must be one of {', '.join(VECTOR_SOURCES)} (or pgmapnet:PATH), got {vectors!r}")
     if pg is None:
-        source = make_source(frames, checkpoint, seed)
+        source = make_source(frames, checkpoint, seed, backend)
         return source, ("oracle" if frames == "oracle" else "priormaskmap")
     if frames != "model":
         raise ValueError(f"--vectors {vectors}: PGMapNet vectors need --frames model (got --frames {frames})")
-    return PGFrameSource(pg, checkpoint), PG_SPEC
+    return PGFrameSource(pg, checkpoint, InferConfig(backend=backend)), PG_SPEC
 
 
 def run_change_benchmark(map_source: str | Sequence[str], n_changes: int, traversals: int, seed: int = 0,
                          frames: str = "oracle", cfg: ChangeBenchConfig = ChangeBenchConfig(),
                          checkpoint: str | Path | None = None, workdir: str | Path | None = None,
-                         vectors: str = "priormaskmap") -> dict[str, Any]:
+                         vectors: str = "priormaskmap", backend: str = "torch") -> dict[str, Any]:
     """The whole benchmark (module docstring); returns the metrics as a JSON-able dict."""
     if n_changes < 0:
         raise ValueError(f"--changes must be >= 0, got {n_changes}")
     if traversals < 1:
         raise ValueError(f"--traversals must be >= 1, got {traversals}")
     sources = [map_source] if isinstance(map_source, str) else list(map_source)
-    source, vectors_name = vector_source(frames, vectors, checkpoint, seed)
+    source, vectors_name = vector_source(frames, vectors, checkpoint, seed, backend)
     if isinstance(source, ModelFrameSource):
         source.check()  # a missing checkpoint fails before anything is simulated
     decision = cfg.decision if cfg.decision is not None else default_decision(source.name)

@@ -7,7 +7,7 @@ from typing import Optional
 
 import typer
 
-from changedet.cli.app import app, echo_json, fail
+from changedet.cli.app import app, echo_json, fail, usage
 
 
 @app.command("eval")
@@ -124,6 +124,8 @@ def bench_changes_cmd(
     checkpoint: Optional[Path] = typer.Option(None, "--checkpoint", help="Model checkpoint (default: the shipped one)."),
     vectors: str = typer.Option("priormaskmap", "--vectors", help="With --frames model, the network whose vectors "
                                 "build patches: priormaskmap or pgmapnet[:PATH] (PACE stays PriorMaskMap's)."),
+    backend: str = typer.Option("torch", "--backend", help="With --frames model, the network's inference path: "
+                                "torch (the reference), onnx or onnx-int8 (ONNX Runtime, CPU)."),
     random_drives: int = typer.Option(2, "--random-drives", help="Random routes per night (false-alarm control)."),
     mix: Optional[str] = typer.Option(None, "--mix", help="Change types and weights, TYPE=WEIGHT,... (e.g. lane_addition=1,delete_crosswalk=2); default: the TbV mix."),
     keep: Optional[Path] = typer.Option(None, "--keep", help="Keep the store, logs and truth in this folder."),
@@ -133,10 +135,14 @@ def bench_changes_cmd(
     import torch
 
     from changedet.bench.changes import ChangeBenchConfig, run_change_benchmark
-    from changedet.frames.network import FrameSourceError
+    from changedet.frames.network import INFER_BACKENDS, FrameSourceError
     from changedet.synth.mix import parse_mix
 
     torch.set_num_threads(1)
+    if backend not in INFER_BACKENDS:
+        usage(f"--backend must be one of {', '.join(INFER_BACKENDS)}, got {backend!r}")
+    if backend != "torch" and frames != "model":
+        usage(f"--backend {backend} needs --frames model (the oracle runs no network)")
     if random_drives < 0:
         fail(f"--random-drives must be >= 0, got {random_drives}")
     try:
@@ -144,7 +150,7 @@ def bench_changes_cmd(
                                       mix=parse_mix(mix) if mix is not None else None)
         res = run_change_benchmark(map_paths if len(map_paths) > 1 else map_paths[0], changes, traversals, seed,
                                    frames, bench_cfg,
-                                   checkpoint=checkpoint, workdir=keep, vectors=vectors)
+                                   checkpoint=checkpoint, workdir=keep, vectors=vectors, backend=backend)
     except (ValueError, FileNotFoundError, FrameSourceError) as e:
         fail(str(e))
     if as_json:

@@ -199,6 +199,9 @@ def run_cmd(db: Path = typer.Option(..., "--db", help="DuckDB store (the flow is
                                                 "(default models/weights/pgmapnet_tiny.pt) gives the vectors that "
                                                 "build patches, PACE decisions still from PriorMaskMap."),
             frames: str = typer.Option("model", "--frames", help="Frame source: model or oracle (simulated logs)."),
+            backend: str = typer.Option("torch", "--backend", help="Network inference path (model frames): torch "
+                                        "(the reference), onnx or onnx-int8 (ONNX Runtime, CPU; the export is "
+                                        "built at first use and cached)."),
             out: Optional[Path] = typer.Option(None, "--out", help="Report and GeoJSON folder (default "
                                                 "runs/<time> in $CHANGEDET_HOME, else $XDG_CACHE_HOME/changedet or "
                                                 "~/.cache/changedet)."),
@@ -216,16 +219,20 @@ def run_cmd(db: Path = typer.Option(..., "--db", help="DuckDB store (the flow is
     if not db.is_file():
         fail(f"no store at {db} (create it with `changedet init --db {db}` and import a map)")
     _check_before_flow(db, wait_s)
-    from changedet.frames.network import FRAME_SOURCES, FrameSourceError
+    from changedet.frames.network import FRAME_SOURCES, INFER_BACKENDS, FrameSourceError
     from flows.nightly import run_nightly
     from flows.runners import RunnerError
     from mapstore.store import StoreError
 
     if frames not in FRAME_SOURCES:
         usage(f"--frames must be one of {', '.join(FRAME_SOURCES)}, got {frames!r}")
+    if backend not in INFER_BACKENDS:
+        usage(f"--backend must be one of {', '.join(INFER_BACKENDS)}, got {backend!r}")
+    if backend != "torch" and frames != "model":
+        usage(f"--backend {backend} needs --frames model (the oracle runs no network)")
     try:
         report = run_nightly(db, logs, runner=runner, workers=workers, address=address, auto_apply=auto_apply,
-                             frames=frames, model=model, out=out, seed=seed, wait_s=wait_s)
+                             frames=frames, model=model, out=out, seed=seed, wait_s=wait_s, backend=backend)
     except (FrameSourceError, RunnerError, StoreError, ValueError) as e:
         fail(str(e))
     if as_json:

@@ -8,22 +8,29 @@ from changedet.frames.network import (
     DEFAULT_CHECKPOINT,
     FRAME_SOURCES,
     FrameSource,
+    InferConfig,
     ModelFrameSource,
     OracleFrameSource,
 )
 from changedet.frames.pg_source import PG_SPEC, PGFrameSource, parse_pg_spec
 
 
-def make_source(kind: str, checkpoint: str | Path | None = None, seed: int = 0) -> FrameSource:
+def make_source(kind: str, checkpoint: str | Path | None = None, seed: int = 0, backend: str = "torch") -> FrameSource:
     """A frame source by name: "model" or "oracle".
+
+    backend: the network's inference path for "model" (`InferConfig.backend`: torch, onnx, onnx-int8); the
+    oracle runs no network, so any backend other than torch is refused for it.
 
     For "model", `checkpoint` is a PriorMaskMap checkpoint (default the shipped one), or "pgmapnet" /
     "pgmapnet:PATH": the shipped PriorMaskMap for PACE and PGMapNet (default models/weights/pgmapnet_tiny.pt)
     for the vectors (changedet.frames.pg_source.PGFrameSource)."""
     pg = parse_pg_spec(checkpoint)
     if kind == "model":
-        return PGFrameSource(pg) if pg is not None else ModelFrameSource(checkpoint)
+        config = InferConfig(backend=backend)  # ValueError naming the backends for an unknown one
+        return PGFrameSource(pg, config=config) if pg is not None else ModelFrameSource(checkpoint, config)
     if kind == "oracle":
+        if backend != "torch":
+            raise ValueError(f"--backend {backend}: the oracle frame source runs no network (use --frames model)")
         if pg is not None:
             raise ValueError(f"--model {checkpoint}: PGMapNet vectors need the model frame source (--frames model)")
         return OracleFrameSource(seed=seed)
