@@ -128,3 +128,14 @@ def test_grid_normalisation_matches_model_convention(frames):
     s = D.make_sample(frames, 0, frames.true_vectors(0), CFG)
     back = DEFAULT_GRID.denormalize(s["gt_pts"][0])
     np.testing.assert_allclose(back, frames.true_vectors(0)[0][1], atol=1e-4)
+
+
+def test_training_opendrive_worlds_load_despite_missing_links(data_dir):
+    """Training geography whose OpenDRIVE links name a junction the file lacks (Berlin's Grosser Stern) still
+    gives a world to drive on: `changedet import` refuses such a file, training warns and drops the links."""
+    path = data_dir / "opendrive" / "berlin-siegessaeule.xodr.gz"
+    if not path.is_file():
+        pytest.skip(f"{path} not in the shared data")
+    with pytest.warns(UserWarning, match="dropped 1 link"):
+        world = D.load_world(path)
+    assert world.lanes

@@ -22,6 +22,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import warnings
 from collections.abc import Iterator, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -222,8 +223,9 @@ def load_world(source: str | Path) -> World:
 
     AV2 log folder or map archive JSON; a Lanelet2 .osm; an OpenDRIVE .xodr / .xodr.gz; an OSM extract (.osm,
     .osm.gz, .pbf: its lanes drawn by the OSM world generator); a GeoJSON file (its own UTM frame). Formats are
-    told apart by `mapstore.sources.detect_format`, as `changedet import` does. Raises ValueError naming the
-    source when it is not a map or holds no lanes to drive on.
+    told apart by `mapstore.sources.detect_format`, as `changedet import` does (OpenDRIVE links to missing roads
+    are dropped with a warning, as `changedet import --lenient` does). Raises ValueError naming the source when
+    it is not a map or holds no lanes to drive on.
     """
     text = str(source)
     if text.startswith("procedural"):
@@ -255,7 +257,12 @@ def load_world(source: str | Path) -> World:
         return w
     if fmt == "geojson":
         return _geojson_world(path)
-    res = read_source(path, None, fmt)
+    # lenient: a world to drive on and render frames from is never stored as a map, so an OpenDRIVE network's
+    # links to roads it lacks are dropped with the importer's warning (training geography: berlin-siegessaeule,
+    # monaco); only `changedet import`, which writes the store, refuses them unless told --lenient
+    res = read_source(path, None, fmt, lenient=True)
+    for line in res.warnings if fmt == "opendrive" else ():
+        warnings.warn(line, UserWarning, stacklevel=2)
     name = {"av2": f"av2:{path.name[:8]}" if path.is_dir() else res.source,
             "lanelet2": f"lanelet2:{path.stem}"}.get(fmt, res.source)
     w = World.from_import(res, name=name)
