@@ -99,7 +99,7 @@ class _GuardedSubprocess(types.ModuleType):
         return getattr(subprocess, name)
 
     @staticmethod
-    def Popen(args, *a, **kw):  # noqa: N802 (subprocess's name)
+    def Popen(args, *a, **kw):
         if isinstance(args, (list, tuple)):
             new = guarded_args(list(args), os.getpid())
             if new != list(args):

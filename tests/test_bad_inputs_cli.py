@@ -17,11 +17,10 @@ import re
 import shutil
 from pathlib import Path
 
+import patch_scenarios as PS
 import pytest
 from cli_run import run_cli
 from test_bad_inputs import REGION, checksum, proc_db  # noqa: F401 (fixture)
-
-import patch_scenarios as PS
 
 USAGE = 2
 
@@ -133,7 +132,7 @@ def patch_db(tmp_path):
 
 def test_patch_steps_refused_in_one_line(capsys, tmp_path, patch_db):
     before = checksum(patch_db)
-    code, out, _ = run_cli(["patches", "list", "--db", patch_db, "--json"], capsys)
+    _, out, _ = run_cli(["patches", "list", "--db", patch_db, "--json"], capsys)
     (pid, status), = [(p["patch_id"], p["status"]) for p in json.loads(out)]
     assert status == "candidate"  # built, not yet vetted
     _refused(capsys, ["patches", "apply", "--db", patch_db, pid], 1, f"cannot apply patch {pid}: it has not been vetted yet")

@@ -22,8 +22,8 @@ from mapstore.store import MapStore
 
 README = Path(__file__).resolve().parent.parent / "README.md"
 MARKER = "<!-- walkthrough:"
-FENCE = re.compile(r"```bash\n(.*?)```", re.S)
-ROWS = re.compile(r"^\((\d+) rows?\)$", re.M)  # changedet sql / tiles: "(N rows)"
+FENCE = re.compile(r"```bash\n(.*?)```", re.DOTALL)
+ROWS = re.compile(r"^\((\d+) rows?\)$", re.MULTILINE)  # changedet sql / tiles: "(N rows)"
 
 
 def walkthrough_commands(text: str) -> list[list[str]]:

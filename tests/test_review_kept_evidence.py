@@ -86,7 +86,7 @@ def test_kept_evidence_survives_later_resets_and_new_nights(db):
 
 def test_a_pending_patch_is_drawn_from_the_live_evidence(db):
     with MapStore.open(db) as store:
-        p, frame, heat, obs = _evidence(store, "P1")  # needs review: nothing kept
+        _, frame, heat, obs = _evidence(store, "P1")  # needs review: nothing kept
         assert kept_tiles(store, "P1") == []
         live, _ = error_raster(store, S.REGION, frame)
         np.testing.assert_array_equal(heat, live)

@@ -1162,12 +1162,8 @@ def read_opendrive_with_summary(
         c.id = base if seen[base] == 1 else f"{base}#{seen[base]}"
     elements += raw.crossings
     summary = dict(raw.summary)
-    warnings = (
-        [f"{path}: dropped {len(missing)} link(s) to roads, junctions or lanes the file lacks: "
-         f"{_references_text(missing, cfg)}"]
-        if missing
-        else []
-    )
+    dropped = f"{path}: dropped {len(missing)} link(s) to roads, junctions or lanes the file lacks: "
+    warnings = [dropped + _references_text(missing, cfg)] if missing else []
     summary |= {
         "dropped_references": len(missing),
         "roads": len(raw.roads),
