@@ -302,7 +302,7 @@ def test_cli_errors_are_one_line(tmp_path: Path, capsys):
         before = snapshot(s)
     for args, needle, exit_code in [  # failures exit 1, usage errors (a malformed option) 2
         (["import", "geojson", str(bad), "--db", str(db), "--region", "pit"], "not valid JSON", 1),
-        (["import", "shapefile", str(bad), "--db", str(db), "--region", "pit"], "unknown import format", 1),
+        (["import", "shapefile", str(bad), "--db", str(db), "--region", "pit"], "unknown import format", 2),
         (
             ["export", "--db", str(tmp_path / "none.db"), "--region", "pit", str(tmp_path / "o.geojson")],
             "no store", 1,

@@ -133,7 +133,7 @@ def import_cmd(fmt: str = typer.Argument(..., metavar="FORMAT",
     from mapstore.store import MapStore, StoreError
 
     if fmt not in IMPORT_FORMATS:
-        fail(f"unknown import format {fmt!r}; expected one of {', '.join(IMPORT_FORMATS)}")
+        usage(f"unknown import format {fmt!r}; expected one of {', '.join(IMPORT_FORMATS)}")
     if crs is not None and crs not in NEW_REGION_FRAMES:
         usage(f"--crs must be one of {', '.join(NEW_REGION_FRAMES)}, got {crs!r}")
     if lenient and fmt != "opendrive":
