@@ -124,7 +124,7 @@ def bulk_load(store: MapStore, cfg: ScaleConfig) -> dict:
         tc = _clock()
         with store.transaction():
             store.con.execute(f"""
-                INSERT INTO cell_evidence
+                INSERT INTO cell_evidence (region, tile_id, cell, traversals, sum_rel, sum_err, sum_empty, last_seen)
                 SELECT '{REGION}', {tile_of(f"i // {per_tile}")} AS tile_id,
                        CAST((i % {per_tile}) * {stride} AS INTEGER) AS cell, {cfg.traversals},
                        (hash(i) % 1000) / 1000.0 * {cfg.traversals}, (hash(i + 1) % 100) / 1000.0,

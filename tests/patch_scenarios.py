@@ -86,7 +86,8 @@ def write_cells(store: MapStore, geom, traversals: int, rel: float, err: float, 
     store.con.register("_cells", tab)
     try:
         store.con.execute(
-            "INSERT INTO cell_evidence SELECT ?, tile_id, cell, ?, ?, ?, ?, ? FROM _cells "
+            "INSERT INTO cell_evidence (region, tile_id, cell, traversals, sum_rel, sum_err, sum_empty, last_seen) "
+            "SELECT ?, tile_id, cell, ?, ?, ?, ?, ? FROM _cells "
             "ON CONFLICT (region, tile_id, cell) DO UPDATE SET traversals = excluded.traversals, "
             "sum_rel = excluded.sum_rel, sum_err = excluded.sum_err, sum_empty = excluded.sum_empty",
             [REGION, traversals, traversals * rel, traversals * err, traversals * (1 - rel - err), when]).fetchall()

@@ -4,7 +4,8 @@ Prior (region 'rev', AV2 Pittsburgh frame): boundaries b1 (y = 10) and b2 (y = 2
 (y = 17) from x = -20 to 110, a short divider d2 (y = 13.5, x 5..45) and crossings c1 (x 20..24)
 and c2 (x 70..74). The real world differs: d2 is painted over, b2 bulges out to y = 25 over
 x 5..45, and a new divider runs at y = 20.5 over x 60..100. Four traversals are written straight
-into the store with SQL (observations and cell evidence, the columns of sql/migrations/001),
+into the store with SQL (observations and cell evidence, the columns of sql/migrations/001, and the
+"what is there" class sums of migration 011: the real world's elements),
 and two patch rows in the stored form of `changedet.patches.lifecycle` (ops as Op.to_json dicts):
   P1 (tile (0, 0)): retire d2, replace b2 - needs_review, one reason carrying '<script>';
   P2 (tile (1, 0)): add the new divider - approved.
@@ -95,12 +96,26 @@ def _cell_evidence(store: MapStore) -> None:
     rel = np.where(err > 0.5, 0.05, 0.3)
     tid, cell = tiles.cell_of(px, py)
     n = len(LOGS)
+    cls = _class_means(pts)  # (3, N) what is there: the real world's paint
     cells = pa.table({"tile_id": tid, "cell": cell.astype(np.int32), "sum_rel": rel * n, "sum_err": err * n,
-                      "sum_empty": (1 - rel - err) * n})
+                      "sum_empty": (1 - rel - err) * n, "sum_div": cls[0] * n, "sum_xw": cls[1] * n,
+                      "sum_bnd": cls[2] * n})
     store.con.register("_cells", cells)  # one bulk insert (executemany of 8,000 rows takes a minute)
-    store.con.execute("INSERT INTO cell_evidence SELECT ?, tile_id, cell, ?, sum_rel, sum_err, sum_empty, ? "
-                      "FROM _cells", [REGION, n, NOW]).fetchall()
+    store.con.execute("INSERT INTO cell_evidence (region, tile_id, cell, traversals, sum_rel, sum_err, sum_empty, "
+                      "last_seen, class_traversals, sum_div, sum_xw, sum_bnd) "
+                      "SELECT ?, tile_id, cell, ?, sum_rel, sum_err, sum_empty, ?, ?, sum_div, sum_xw, sum_bnd "
+                      "FROM _cells", [REGION, n, NOW, n]).fetchall()
     store.con.unregister("_cells")
+
+
+def _class_means(pts) -> np.ndarray:
+    """(N,) shapely points -> (3, N) mean P(divider, ped_crossing, boundary): 0.85 on the true elements of a class
+    (lines within 0.3 m, crossings inside), 0.05 elsewhere (the "what is there" layer, migration 011)."""
+    out = np.full((3, len(pts)), 0.05)
+    for cls, g in truth():
+        on = shapely.contains(g, pts) if isinstance(g, Polygon) else shapely.distance(pts, g) < 0.3
+        out[cls, on] = 0.85
+    return out
 
 
 def _op(kind: str, eid: str, cls: int, geom=None, old=None, evidence=None) -> dict:

@@ -113,13 +113,15 @@ def test_duplicate_cells_in_one_delta_are_not_collapsed(store, evidences):
         mean_rel=np.concatenate([ev.mean_rel, [0.5]]).astype(np.float32),
         mean_err=np.concatenate([ev.mean_err, [0.25]]).astype(np.float32),
         mean_empty=np.concatenate([ev.mean_empty, [0.25]]).astype(np.float32),
+        class_means=np.concatenate([ev.class_means, [[0.75], [0.0], [0.0]]], axis=1).astype(np.float32),
         observations=[])
     ingest_traversal(store, REGION, "log-dup", dup, IngestMeta(T0))
-    row = store.con.execute("SELECT traversals, sum_rel, sum_err FROM cell_evidence WHERE tile_id = ? AND cell = ?",
-                            [int(ev.tile_id[0]), int(ev.cell[0])]).fetchall()[0]
-    assert row[0] == 2
+    row = store.con.execute("SELECT traversals, sum_rel, sum_err, class_traversals, sum_div FROM cell_evidence "
+                            "WHERE tile_id = ? AND cell = ?", [int(ev.tile_id[0]), int(ev.cell[0])]).fetchall()[0]
+    assert row[0] == 2 and row[3] == 2
     assert row[1] == pytest.approx(float(ev.mean_rel[0]) + 0.5, abs=1e-6)
     assert row[2] == pytest.approx(float(ev.mean_err[0]) + 0.25, abs=1e-6)
+    assert row[4] == pytest.approx(float(ev.class_means[0, 0]) + 0.75, abs=1e-6)
     assert _counts(store)[1] == ev.cells
 
 

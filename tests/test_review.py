@@ -61,11 +61,11 @@ def test_panels_show_the_evidence_and_the_operations(rendered):
     out = rendered.parent
     p1, p2 = _rgb(out / "P1.png"), _rgb(out / "P2.png")
     h, w = p1.shape[:2]
-    top_right = p1[: h // 2, w // 2:]
-    bottom_right_1, bottom_right_2 = p1[h // 2:, w // 2:], p2[h // 2:, w // 2:]
+    top_middle = p1[: h // 2, w // 3: 2 * w // 3]  # panels 2 x 3: prior | heat map | what is there above
+    bottom_right_1, bottom_right_2 = p1[h // 2:, w // 3: 2 * w // 3], p2[h // 2:, w // 3: 2 * w // 3]  # patched
     # heat map: strongly erroneous cells on d2 (0.8) are dark red in YlOrRd; unobserved cells grey
-    assert _share_near(top_right, "#c8c8c8", 0.03) > 0.2
-    assert _share_near(top_right, "#bd0026", 0.15) > 0.002
+    assert _share_near(top_middle, "#c8c8c8", 0.03) > 0.2
+    assert _share_near(top_middle, "#bd0026", 0.15) > 0.002
     # patched map: P1 retires (red) and replaces (blue new geometry); P2 only adds (green)
     assert _share_near(bottom_right_1, "#e53e3e", 0.1) > 0.0005
     assert _share_near(bottom_right_1, "#1c7ed6", 0.1) > 0.0005

@@ -48,7 +48,7 @@ def _in_tile(store: MapStore, table: str) -> int:
 def _drives_panel(path) -> np.ndarray:
     img = mpimg.imread(path)[..., :3]  # (H, W, 3)
     h, w = img.shape[:2]
-    return img[h // 2:, : w // 2]  # bottom left: the drives' observations and their fusion
+    return img[h // 2:, : w // 3]  # bottom left of 2 x 3: the drives' observations and their fusion
 
 
 def test_applied_patch_review_keeps_its_heat_map_and_drives(db, tmp_path):

@@ -7,7 +7,8 @@ as Arrow tables (zero-copy from numpy) and merged with set-based SQL from `sql/q
 
 * `cell_evidence`: grouped to unique (tile_id, cell) keys in numpy (`_cells_table`), GROUP BY'd
   again in SQL, then MERGE (an upsert, like INSERT ... ON CONFLICT) adding traversals (+1 per
-  log) and the per-traversal means to the sums;
+  log) and the per-traversal means to the sums, the PACE means and the "what is there" class means
+  (`TraversalEvidence.class_means`; class_traversals +1 per log that has them);
 * `tile_traversals`: one row per (tile, log);
 * `observations`: the traversal's local-map vectors as WKB plus bounding box;
 * `element_traversals`: per (tile, prior element, log) the vector evidence and the PACE masses on the element's
@@ -31,6 +32,9 @@ import sql as sql_files
 from changedet.evidence.traversal import TraversalEvidence
 from changedet.frames.logs import check_log_id
 from mapstore.tiles import CELLS_IN_TILE
+
+CLASS_MEAN_COLUMNS = ("mean_div", "mean_xw", "mean_bnd")  # delta columns of the class means, MapTR order
+#                                                          (summed into cell_evidence.sum_div / sum_xw / sum_bnd)
 
 
 @dataclass(frozen=True)
@@ -72,7 +76,9 @@ def _cells_table(batch: list[tuple[str, TraversalEvidence, IngestMeta]]) -> pa.T
         return pa.table({"tile_id": pa.array([], pa.int64()), "cell": pa.array([], pa.int32()),
                          "traversals": pa.array([], pa.int32()), "mean_rel": pa.array([], pa.float64()),
                          "mean_err": pa.array([], pa.float64()), "mean_empty": pa.array([], pa.float64()),
-                         "last_seen": pa.array([], pa.timestamp("us"))})
+                         "last_seen": pa.array([], pa.timestamp("us")),
+                         "class_traversals": pa.array([], pa.int32()),
+                         **{name: pa.array([], pa.float64()) for name in CLASS_MEAN_COLUMNS}})
     if np.any(cell < 0) or np.any(cell >= CELLS_IN_TILE):
         raise ValueError(f"cell evidence has a cell index outside [0, {CELLS_IN_TILE})")
     heads = tid[np.flatnonzero(np.diff(tid, prepend=tid[0] - 1))]  # first row of each run (rows come sorted)
@@ -84,6 +90,8 @@ def _cells_table(batch: list[tuple[str, TraversalEvidence, IngestMeta]]) -> pa.T
 
     def total(name: str) -> np.ndarray:
         return np.bincount(key, weights=np.concatenate([getattr(e, name) for e in ev]), minlength=size)[nz]
+
+    classes = _class_sums(ev, key, size, nz)  # class_traversals and the three class sums
 
     seen = np.zeros(size, dtype=np.int64)  # microseconds since the epoch; the latest log wins
     off = 0
@@ -102,7 +110,26 @@ def _cells_table(batch: list[tuple[str, TraversalEvidence, IngestMeta]]) -> pa.T
         "mean_err": total("mean_err"),
         "mean_empty": total("mean_empty"),
         "last_seen": pa.array(seen[nz].astype("datetime64[us]"), type=pa.timestamp("us")),
+        **classes,
     })
+
+
+def _class_sums(ev: list[TraversalEvidence], key: np.ndarray, size: int, nz: np.ndarray) -> dict[str, np.ndarray]:
+    """Per unique key nz (K,): class_traversals (K,) int32, the rows of logs with class means, and the sums of
+    their mean P(divider / ped_crossing / boundary) (K,) float64 (zeros for a batch without class means).
+
+    key: (R,) dense key of every row of the batch (logs in batch order); size: the key space."""
+    has = [e.class_means is not None for e in ev]
+    if not any(has):
+        zeros = np.zeros(len(nz))
+        return {"class_traversals": np.zeros(len(nz), np.int32), **{n: zeros for n in CLASS_MEAN_COLUMNS}}
+    rows = np.concatenate([np.full(e.cells, h) for e, h in zip(ev, has)])  # (R,) bool: the row has class means
+    means = np.concatenate([e.class_means if h else np.zeros((len(CLASS_MEAN_COLUMNS), e.cells), np.float32)
+                            for e, h in zip(ev, has)], axis=1)  # (3, R)
+    out = {"class_traversals": np.bincount(key, weights=rows, minlength=size)[nz].astype(np.int32)}
+    for k, name in enumerate(CLASS_MEAN_COLUMNS):
+        out[name] = np.bincount(key, weights=means[k], minlength=size)[nz]
+    return out
 
 
 def _tiles_table(batch: list[tuple[str, TraversalEvidence, IngestMeta]]) -> pa.Table:
@@ -215,6 +242,9 @@ def ingest_traversals(store, region: str, items: Sequence[tuple[str, TraversalEv
         check_log_id(lid)  # LogError (a ValueError) for path separators, '..', empty ids
         if not isinstance(e, TraversalEvidence):
             raise ValueError(f"log {lid}: evidence must be a TraversalEvidence, got {type(e).__name__}")
+        if e.class_means is not None and np.shape(e.class_means) != (len(CLASS_MEAN_COLUMNS), e.cells):
+            raise ValueError(f"log {lid}: class_means must be ({len(CLASS_MEAN_COLUMNS)}, {e.cells}) (one column per "
+                             f"cell row), got {np.shape(e.class_means)}")
         if not isinstance(m.observed_at, datetime):
             raise ValueError(f"log {lid}: meta.observed_at must be a datetime, got {m.observed_at!r}")
     store.get_region(region)

@@ -16,7 +16,10 @@ Two products, both compact enough for a worker to hand to the single writer (DES
    `err_dominance` x mean P(rel); rel_mass: sum of mean P(rel) over the others). Restricting the
    masses to well-seen occupied cells keeps the faint noise of the thousands of empty cells, and
    dominance the faint erroneous noise of reliable cells, out of the erroneous share that
-   `changedet.decide` votes on.
+   `changedet.decide` votes on. What is there (`FrameOutputs.class_probs`, when every frame of the
+   traversal carries them) is pooled the same way: per global cell the mean P(divider),
+   P(ped_crossing), P(boundary) over the same samples (`TraversalEvidence.class_means`), so many weak
+   frames add up to one traversal's mean, and the store sums those means over traversals and nights.
 
 2. **Traversal-level local map.** Each key frame's vectors are moved to the region frame and
    merged with the tracks of earlier frames: lines of the same class whose points lie within
@@ -37,7 +40,7 @@ import shapely
 import torch
 from shapely.geometry import LineString, Polygon
 
-from changedet.frames.outputs import EMPTY, ERR, PROB_SUM_TOL, REL, FrameOutputs
+from changedet.frames.outputs import CLASS_PROB_SCALE, EMPTY, ERR, PROB_SUM_TOL, REL, FrameOutputs
 from mapstore import tiles
 from mapstore.window import ego_to_region
 from models.bev import DEFAULT_GRID, NUM_CLASSES, NUM_POINTS, BEVGrid
@@ -142,6 +145,8 @@ class TraversalEvidence:
     tile_vec_new_m: np.ndarray | None = None  # (T,) traversal vector length with no prior element near
     elements: ElementEvidence | None = None  # per (tile, prior element) seen / missing metres, own PACE masses;
     #                                         None = not computed
+    class_means: np.ndarray | None = None  # (3, N) float32 mean P(divider, ped_crossing, boundary) of each cell row
+    #                                        over its samples; None when the frames carry no class_probs
 
     def vec(self, name: str) -> np.ndarray:
         """(T,) float64 vector-evidence column `name` (prior / missing / new), zeros when not computed."""
@@ -156,7 +161,8 @@ class TraversalEvidence:
         arrays = (self.tile_id, self.cell, self.mean_rel, self.mean_err, self.mean_empty, self.prior_occupied,
                   self.samples, self.tile_ids, self.tile_cells_observed, self.tile_prior_occupied,
                   self.tile_err_mass, self.tile_rel_mass)
-        return int(sum(a.nbytes for a in arrays))
+        extra = 0 if self.class_means is None else self.class_means.nbytes
+        return int(sum(a.nbytes for a in arrays)) + extra
 
 
 # ---------------------------------------------------------------------------------------------
@@ -175,6 +181,8 @@ class TraversalEvidence:
 _F32_EXACT_INT = 1 << 24  # float32 holds every integer below 2**24 exactly: bound on a chunk box's index
 _CHANNELS = 5  # per cell of a tile block: sum P(rel), sum P(err), sum P(empty), samples, prior samples
 _N, _PRIOR = 3, 4  # channels of the samples and of the samples on the prior raster
+_CLS = slice(_CHANNELS, _CHANNELS + NUM_CLASSES)  # with class_probs, 3 more: sum of the uint8 P(class) x 255
+#   (integers: exact in float32 up to 2**24 / (255 x ~5 samples per frame) = 13,000 frames a chunk)
 
 
 def _lattice(pose: np.ndarray, grid: BEVGrid, margin: float
@@ -223,7 +231,9 @@ def _frame_ok(f: FrameOutputs, total: np.ndarray) -> bool:
     if not (type(p) is np.ndarray and p.dtype == np.float32 and p.shape == (3, *total.shape)
             and type(obs) is np.ndarray and obs.dtype == np.bool_ and obs.shape == total.shape
             and type(prior) is np.ndarray and prior.dtype == np.bool_ and prior.shape == total.shape
-            and (f.beta is None or (type(f.beta) is np.ndarray and f.beta.shape == total.shape))):
+            and (f.beta is None or (type(f.beta) is np.ndarray and f.beta.shape == total.shape))
+            and (f.class_probs is None or (type(f.class_probs) is np.ndarray and f.class_probs.dtype == np.uint8
+                                           and f.class_probs.shape == (NUM_CLASSES, *total.shape)))):
         return False
     if not p.min() >= -tol:
         return False
@@ -242,19 +252,21 @@ def _frame_ok(f: FrameOutputs, total: np.ndarray) -> bool:
 
 
 class _TileBlocks:
-    """A traversal's sums: one dense (5, 100, 100) float64 block per touched tile.
+    """A traversal's sums: one dense (C, 100, 100) float64 block per touched tile.
 
-    Channels [sum P(rel), sum P(err), sum P(empty), samples, prior samples]; block rows are the
+    Channels [sum P(rel), sum P(err), sum P(empty), samples, prior samples] (C = 5), with class
+    probabilities also [sum q(divider), sum q(ped_crossing), sum q(boundary)] (C = 8; q = P x 255); block rows are the
     in-tile cell rows (along +y), columns the cell columns (along +x), so a block's flat index is
     `cell`. Chunk sums are added in chunk order, so every cell's float64 sum is the same sequence
     of additions as a sparse merge of the chunks (absent chunks add exact zeros).
     """
 
-    def __init__(self) -> None:
-        self.blocks: dict[tuple[int, int], np.ndarray] = {}  # (tx, ty) -> (5, 100, 100)
+    def __init__(self, channels: int = _CHANNELS) -> None:
+        self.channels = channels
+        self.blocks: dict[tuple[int, int], np.ndarray] = {}  # (tx, ty) -> (C, 100, 100)
 
     def add(self, box: np.ndarray, x0: int, y0: int) -> None:
-        """box: (5, sy, sx) chunk sums; box[:, 0, 0] belongs to global cell (x0, y0)."""
+        """box: (C, sy, sx) chunk sums; box[:, 0, 0] belongs to global cell (x0, y0)."""
         cpt = tiles.CELLS_PER_TILE
         _, sy, sx = box.shape
         for ty in range(y0 // cpt, (y0 + sy - 1) // cpt + 1):
@@ -266,14 +278,14 @@ class _TileBlocks:
                 if blk is None:
                     if not part[_N].any():
                         continue  # a corner of the box no sample reached
-                    blk = self.blocks[(tx, ty)] = np.zeros((_CHANNELS, cpt, cpt))
+                    blk = self.blocks[(tx, ty)] = np.zeros((self.channels, cpt, cpt))
                 blk[:, r0 - ty * cpt:r1 - ty * cpt, c0 - tx * cpt:c1 - tx * cpt] += part
 
     def rows(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """Observed cells sorted by (tile_id, cell): tile_ids (T,), counts (T,), cell (N,) int64, sums (5, N)."""
+        """Observed cells sorted by (tile_id, cell): tile_ids (T,), counts (T,), cell (N,) int64, sums (C, N)."""
         keys, counts, cells, sums = [], [], [], []
         for key in sorted(self.blocks):  # tile ids sort by (tx, ty)
-            b = self.blocks[key].reshape(_CHANNELS, -1)  # (5, 10000)
+            b = self.blocks[key].reshape(self.channels, -1)  # (C, 10000)
             nz = np.flatnonzero(b[_N] > 0)
             if len(nz):
                 keys.append(key)
@@ -281,7 +293,7 @@ class _TileBlocks:
                 cells.append(nz)
                 sums.append(b[:, nz])
         if not keys:
-            return np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros((_CHANNELS, 0))
+            return np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros((self.channels, 0))
         k = np.array(keys, dtype=np.int64)  # (T, 2)
         return (tiles.tile_id(k[:, 0], k[:, 1]), np.array(counts), np.concatenate(cells),
                 np.concatenate(sums, axis=1))
@@ -331,6 +343,11 @@ def _chunk_into(frames: Sequence[FrameOutputs], first: int, grid: BEVGrid, cfg: 
     acc = torch.zeros((3, size), dtype=torch.float32)  # float32 sums of <= ~1e3 terms: 1e-4 relative, ample
     lin_t = torch.from_numpy(lin)  # shares `lin`
     idx_prior = []
+    classes = out.channels > _CHANNELS  # every frame carries class_probs (cell_evidence checked)
+    if classes:
+        cacc = torch.zeros((NUM_CLASSES, size), dtype=torch.float32)  # integer sums of q = P x 255: exact
+        csrc = np.empty((NUM_CLASSES, h * w), np.float32)  # the frame's q, reused (a second index_add_ is
+        #                                                      cheaper than one over 6 channels)
     for k, f in enumerate(frames):
         if cfg.validate_frames and not _frame_ok(f, fx):
             f.validate(f"frame {first + k}")  # raises, naming the frame and the problem
@@ -347,24 +364,33 @@ def _chunk_into(frames: Sequence[FrameOutputs], first: int, grid: BEVGrid, cfg: 
             src = src.astype(np.float32)
         prior = f.prior_occupied.ravel()
         obs = f.observed.ravel()
+        if classes:
+            np.copyto(csrc, f.class_probs.reshape(NUM_CLASSES, -1))  # (3, H*W) uint8 -> float32
         if obs.all():
             acc.index_add_(1, lin_t, torch.from_numpy(src))
+            if classes:
+                cacc.index_add_(1, lin_t, torch.from_numpy(csrc))
             idx_prior.append(lin.compress(prior))  # a copy: `lin` is overwritten by the next frame
         else:
             li = lin[obs]
-            acc.index_add_(1, torch.from_numpy(li), torch.from_numpy(np.ascontiguousarray(src[:, obs])))
+            li_t = torch.from_numpy(li)
+            acc.index_add_(1, li_t, torch.from_numpy(np.ascontiguousarray(src[:, obs])))
+            if classes:
+                cacc.index_add_(1, li_t, torch.from_numpy(np.ascontiguousarray(csrc[:, obs])))
             idx_prior.append(li.compress(prior[obs]))
-    box = np.empty((_CHANNELS, size))  # (5, size) float64 chunk sums
+    box = np.empty((out.channels, size))  # (C, size) float64 chunk sums
     np.copyto(box[:3], acc.numpy())  # float32 -> float64
     mass = box[REL] + box[ERR]
     mass += box[EMPTY]  # (size,) = samples, up to rounding (the order of sums.sum(axis=0))
     np.rint(mass, out=box[_N])
     box[_PRIOR] = np.bincount(np.concatenate(idx_prior), minlength=size)
+    if classes:
+        np.copyto(box[_CLS], cacc.numpy())
     if not cfg.validate_frames:
         # only cells this chunk saw (mass > 0.5) count; validated probabilities give every seen
         # cell a mass >= 1 - PROB_SUM_TOL and leave unseen cells at exact zeros, so this is a no-op then
         box[:, ~(mass > 0.5)] = 0.0
-    out.add(box.reshape(_CHANNELS, sy, sx), x0 + mx, y0 + my)
+    out.add(box.reshape(out.channels, sy, sx), x0 + mx, y0 + my)
 
 
 def cell_evidence(frames: Sequence[FrameOutputs], config: EvidenceConfig = EvidenceConfig(),
@@ -372,10 +398,12 @@ def cell_evidence(frames: Sequence[FrameOutputs], config: EvidenceConfig = Evide
     """Cell evidence and tile summaries of one traversal (no local map; see `traversal_evidence`).
 
     With `validate_frames`, every frame is checked (`FrameOutputs.validate`) and the first bad one
-    raises its ValueError naming "frame i"; nothing is returned then.
+    raises its ValueError naming "frame i"; nothing is returned then. `class_means` is filled when every
+    frame carries class_probs (a source gives them for all its frames or none), else None.
     """
     cfg = config
-    blocks = _TileBlocks()
+    classes = len(frames) > 0 and all(f.class_probs is not None for f in frames)
+    blocks = _TileBlocks(_CHANNELS + NUM_CLASSES if classes else _CHANNELS)
     for i in range(0, len(frames), cfg.chunk_frames):
         _chunk_into(frames[i:i + cfg.chunk_frames], i, grid, cfg, blocks)
     tile_ids, counts, cell, s = blocks.rows()
@@ -391,6 +419,7 @@ def cell_evidence(frames: Sequence[FrameOutputs], config: EvidenceConfig = Evide
     prior_occ = s[_PRIOR] / n >= cfg.prior_min_share
     occupied = (prior_occ | (mean_rel + mean_err >= cfg.occupied_min_mass)) & (n >= cfg.occupied_min_samples)
     err_dom = mean_err >= cfg.err_dominance * mean_rel  # each occupied cell adds one class's mass (module doc)
+    class_means = (s[_CLS] / (CLASS_PROB_SCALE * n)).astype(np.float32) if classes else None  # (3, K)
     return TraversalEvidence(
         frames=len(frames), tile_id=tid, cell=cell.astype(np.int32),
         mean_rel=mean_rel.astype(np.float32), mean_err=mean_err.astype(np.float32),
@@ -399,6 +428,7 @@ def cell_evidence(frames: Sequence[FrameOutputs], config: EvidenceConfig = Evide
         tile_prior_occupied=np.add.reduceat(prior_occ.astype(np.int32), start),
         tile_err_mass=np.add.reduceat(np.where(occupied & err_dom, mean_err, 0.0), start),
         tile_rel_mass=np.add.reduceat(np.where(occupied & ~err_dom, mean_rel, 0.0), start),
+        class_means=class_means,
     )
 
 

@@ -12,7 +12,9 @@ observations; only PGMapNet reads it):
   (`models.bev.rasterize`); the
   sensor frame from the log; frames batched through the network; outputs are the PACE
   probabilities (softmax of `pace_logits`), the refined mask beta and the scored vectors
-  (`models.priormaskmap.postprocess`, ego metres) above `score_threshold`. `InferConfig.backend` "onnx"
+  (`models.priormaskmap.postprocess`, ego metres) above `score_threshold`, and what is there per cell
+  (`FrameOutputs.class_probs`: sigmoid of `seg_logits`, uint8; none on the ONNX backends, which do not export
+  the seg head). `InferConfig.backend` "onnx"
   (or "onnx-int8") runs the same network as a cached ONNX export through ONNX Runtime
   (`changedet.frames.fast_infer`); "torch", the default, is the reference.
 * `PGFrameSource(pg_checkpoint)` (`changedet.frames.pg_source`) - the same PriorMaskMap for PACE and beta (the
@@ -43,7 +45,7 @@ import numpy as np
 
 from changedet.frames.fast_infer import BACKENDS, file_sha256, network_for, warn_once
 from changedet.frames.logs import DriveLog, LogError, read_ground_truth
-from changedet.frames.outputs import FrameOutputs, FrameVector
+from changedet.frames.outputs import FrameOutputs, FrameVector, class_probs_from_logits
 from changedet.paths import ROOT
 from mapstore.window import WindowIndex
 from models.bev import DEFAULT_GRID, NUM_POINTS, nearest_first, rasterize, resample_polyline
@@ -280,6 +282,8 @@ class ModelFrameSource:
                 res = network(batch)
                 probs = res["pace_logits"].float().softmax(dim=1).cpu().numpy()  # (B, 3, H, W)
                 beta = res["beta"].float().cpu().numpy()[:, 0]  # (B, H, W)
+                seg = res.get("seg_logits")  # (B, 3, H, W); the ONNX stages do not export the seg head
+                classes = class_probs_from_logits(seg) if seg is not None else None  # (B, 3, H, W) uint8
                 dets = self.batch_vectors(poses, batch["sensor"], res, context, state)
             for j, i in enumerate(idx):
                 out.append(FrameOutputs(
@@ -288,7 +292,8 @@ class ModelFrameSource:
                     prior_occupied=priors[j]["prior_raster"].any(axis=0),
                     beta=beta[j].astype(np.float32),
                     vectors=[FrameVector(cls=c, pts=p, score=s) for c, p, s in dets[j]],
-                    timestamp_ns=int(log.poses.timestamp_ns[i])))
+                    timestamp_ns=int(log.poses.timestamp_ns[i]),
+                    class_probs=None if classes is None else classes[j]))
         return out
 
 

@@ -12,12 +12,16 @@ prior's ego vectors around the pose (`mapstore.window.WindowIndex.query`) and re
   that many pixels (absorbs sub-pixel geometry noise; 0 = Eq. 2 exactly).
 * Noise: each cell's label flips to a random other class with `flip_rate`; probabilities are
   softmax((margin * onehot + N(0, sigma)) / temperature).
+* What is there (`FrameOutputs.class_probs`, with `class_probs`): per class on its own, the true raster
+  with the same noise: a cell's presence flips with `flip_rate`, and P = sigmoid((margin * (2 t - 1) +
+  N(0, sigma)) / temperature), quantised to uint8. Drawn from a second Generator of the same seed, so the
+  PACE probabilities and vectors are those of an oracle without it, draw for draw.
 * Vectors: the true vectors resampled to 20 points, each dropped with `drop_rate`, shifted by
   a per-vector offset and per-point jitter, plus Poisson(`false_positive_rate`) random short
   false vectors per frame. Scores are uniform in the configured ranges.
 
-Everything is drawn from one seeded numpy Generator, so a (config, seed, frames) triple
-reproduces exactly.
+Everything is drawn from seeded numpy Generators (one for PACE and vectors, one for the class
+probabilities), so a (config, seed, frames) triple reproduces exactly.
 """
 
 from __future__ import annotations
@@ -29,8 +33,11 @@ from typing import Any
 import cv2
 import numpy as np
 
-from changedet.frames.outputs import EMPTY, ERR, REL, FrameOutputs, FrameVector
+from changedet.frames.outputs import EMPTY, ERR, REL, FrameOutputs, FrameVector, quantize_class_probs
 from models.bev import DEFAULT_GRID, NUM_POINTS, BEVGrid, rasterize, resample_polyline
+
+
+CLASS_STREAM = 1  # second entropy word of the class-noise Generator: (seed, 1), apart from the PACE stream (seed)
 
 
 @dataclass(frozen=True)
@@ -42,6 +49,8 @@ class OracleConfig:
     temperature: float = 1.0  # softmax temperature; > 1 gives softer (less confident) probabilities
     tolerance_px: int = 0  # Eq. 2 exactly; 1 = a pixel differs only if no same-class pixel within 1 px
     raster_thickness: int = 1  # line width of the prior / truth rasters in pixels (models.bev.rasterize default)
+    # --- what is there (per-class probabilities, the same noise as PACE's) ---
+    class_probs: bool = True  # give FrameOutputs.class_probs from the truth raster; False leaves them None
     # --- sensor view ---
     occlusion_rate: float = 0.0  # probability per frame of one unobserved (occluded) rectangle
     occlusion_rows: int = 40  # its size in BEV rows (12 m along x) ...
@@ -99,6 +108,7 @@ class OracleFrameSource:
         self.config = config
         self.grid = grid
         self.rng = np.random.default_rng(seed)
+        self.class_rng = np.random.default_rng([seed, CLASS_STREAM])  # class noise: leaves self.rng's draws as they were
 
     def frame(self, pose: tuple[float, float, float], true_vectors: Iterable[Any],
               prior_vectors: Iterable[Any], timestamp_ns: int | None = None) -> FrameOutputs:
@@ -113,9 +123,10 @@ class OracleFrameSource:
         observed = self._observed()  # (H, W) bool
         beta = (1.0 - probs[ERR]).astype(np.float32)  # trust in the prior: 1 - P(erroneous)
         vectors = self._noisy_vectors(true_cp)
+        classes = self._noisy_classes(t_r) if cfg.class_probs else None  # (3, H, W) uint8
         return FrameOutputs(pose=(float(pose[0]), float(pose[1]), float(pose[2])), pace_probs=probs,
                             observed=observed, prior_occupied=p_r.any(axis=0), beta=beta,
-                            vectors=vectors, timestamp_ns=timestamp_ns)
+                            vectors=vectors, timestamp_ns=timestamp_ns, class_probs=classes)
 
     def traversal(self, poses: Sequence[tuple[float, float, float]], true_window: Any,
                   prior_window: Any) -> list[FrameOutputs]:
@@ -140,6 +151,18 @@ class OracleFrameSource:
         logits -= logits.max(axis=0, keepdims=True)
         e = np.exp(logits)
         return (e / e.sum(axis=0, keepdims=True)).astype(np.float32)
+
+    def _noisy_classes(self, true_raster: np.ndarray) -> np.ndarray:
+        """(3, H, W) {0, 1} true raster -> (3, H, W) uint8 quantised per-class probabilities (module docstring)."""
+        cfg, rng = self.config, self.class_rng
+        present = true_raster.astype(bool)
+        if cfg.flip_rate > 0:
+            present ^= rng.random(present.shape, dtype=np.float32) < cfg.flip_rate
+        logits = np.where(present, np.float32(cfg.logit_margin), np.float32(-cfg.logit_margin))  # (3, H, W)
+        if cfg.logit_noise_sigma > 0:
+            logits += np.float32(cfg.logit_noise_sigma) * rng.standard_normal(logits.shape, dtype=np.float32)
+        logits /= np.float32(cfg.temperature)
+        return quantize_class_probs(1.0 / (1.0 + np.exp(-logits)))
 
     def _observed(self) -> np.ndarray:
         cfg, g, rng = self.config, self.grid, self.rng

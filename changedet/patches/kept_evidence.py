@@ -5,7 +5,8 @@ described the map before the patch, so the next nights start afresh. The review 
 drives) would then be empty. `keep_evidence` copies what those tiles held into `patch_cell_evidence` /
 `patch_observations` (sql/migrations/010_patch_evidence.sql) just before the reset, once per patch: a later apply
 (after a rollback), a rebase or a delivery's reset keeps the first copy. `error_cells` and `observations` are what
-the review draws: for the tiles the patch's apply reset, the kept evidence; elsewhere in the frame, the live one.
+the review draws: for the tiles the patch's apply reset, the kept evidence; elsewhere in the frame, the live one
+(`class_cells`, the "what is there" layer of migration 011, likewise: it is kept with the cells).
 A patch applied before migration 010 has nothing kept and is drawn from the live evidence, as before.
 """
 
@@ -51,6 +52,18 @@ def error_cells(store: MapStore, patch: Patch, tile_ids: Iterable[int]) -> list[
     return [(int(t), int(c), float(e)) for t, c, e in rows]
 
 
+def class_cells(store: MapStore, region: str, patch: Patch | None, tile_ids: Iterable[int]
+                ) -> list[tuple[int, int, int, float, float, float]]:
+    """(tile_id, cell, class_traversals, mean P(divider), P(ped_crossing), P(boundary)) of the cells of `tile_ids`
+    with "what is there" evidence as the review draws them (with `patch`: its kept evidence where its apply reset
+    the tiles; None: the live evidence of `region`)."""
+    rows = store.con.execute(sql_files.query("patch_evidence_class_cells"),
+                             {"region": region, "patch_id": "" if patch is None else patch.patch_id,
+                              "frame_ids": _ids(tile_ids),
+                              "kept_ids": [] if patch is None else kept_tiles(store, patch.patch_id)}).fetchall()
+    return [(int(t), int(c), int(n), float(d), float(x), float(b)) for t, c, n, d, x, b in rows]
+
+
 def observations(store: MapStore, patch: Patch, frame: tuple[float, float, float, float]
                  ) -> list[tuple[str, str, int, bytes, Any]]:
     """(obs_id, log_id, cls, wkb, score) of the observations whose bbox overlaps `frame` (xmin, ymin, xmax, ymax) as
@@ -62,4 +75,4 @@ def observations(store: MapStore, patch: Patch, frame: tuple[float, float, float
                               "xmin": xmin, "xmax": xmax, "ymin": ymin, "ymax": ymax}).fetchall()
 
 
-__all__ = ["error_cells", "keep_evidence", "kept_tiles", "observations"]
+__all__ = ["class_cells", "error_cells", "keep_evidence", "kept_tiles", "observations"]

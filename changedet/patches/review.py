@@ -1,16 +1,22 @@
 """Review pictures of map patches: one PNG per patch and an HTML index that links them.
 
-A map engineer decides on a patch by looking at four panels drawn on ONE common frame (the
-patch's tiles plus a margin, region-frame metres, north up, with a scale bar):
+A map engineer decides on a patch by looking at six panels drawn on ONE common frame (the
+patch's tiles plus a margin, region-frame metres, north up, with a scale bar), in two rows
+(1 2 3 above, 4 5 6 below):
 
   1. the prior: live elements at the patch's base version, coloured by class;
   2. the erroneous evidence: per 0.5 m cell, sum_err / traversals of `cell_evidence` (the mean
      P(erroneous) a traversal gave the cell), on the cell grid with a colour bar; cells no
      traversal observed are grey;
-  3. the drives: every observation of the patch's logs (`observations`) faint, and the fusion of
+  4. the drives: every observation of the patch's logs (`observations`) faint, and the fusion of
      those inside the patch's tiles (`changedet.patches.fuse`, the step `changedet.patches.build` ran) bold;
-  4. the patched map: the prior with the patch's operations applied - retired elements red
-     dashed, added ones green, replaced ones old (orange dashed) -> new (blue).
+  3. what is there: the tile store's class layer (migration 011, view cell_classes), each observed cell
+     in the colour of its strongest class by its mean probability over the traversals, white where no
+     class is there, grey where no traversal with class probabilities saw it
+     (`changedet.patches.review_classes`);
+  5. the patched map: the prior with the patch's operations applied - retired elements red
+     dashed, added ones green, replaced ones old (orange dashed) -> new (blue);
+  6. how many traversals the class layer pooled per cell (few = pale, many = dark).
 
 `render_review(store, region, patch_ids, out_dir)` writes `<patch_id>.png` per patch and
 `index.html` (id, status, operations, support, confidence and vetting reasons of each patch, all
@@ -48,6 +54,13 @@ from changedet.patches import kept_evidence  # noqa: E402
 from changedet.patches.fuse import FuseConfig, ObservedVector, clip_to_area, fuse  # noqa: E402
 from changedet.patches.lifecycle import list_patches, load_patch  # noqa: E402
 from changedet.patches.model import Patch  # noqa: E402
+from changedet.patches.review_classes import (  # noqa: E402
+    ClassPanelConfig,
+    class_raster,
+    draw_class_panels,
+    frame_grid,
+    grid_index,
+)
 from mapstore import tiles  # noqa: E402
 from mapstore.elements import CLASS_NAMES  # noqa: E402
 from mapstore.store import MapStore  # noqa: E402
@@ -76,7 +89,7 @@ class ReviewStyle:
 @dataclass(frozen=True)
 class ReviewConfig:
     margin_m: float = 10.0  # context around the patch's tiles: two lane widths
-    panel_inches: float = 4.6  # width of one panel; four panels 2 x 2 at dpi 100: ~1000 px wide
+    panel_inches: float = 4.6  # width of one panel; six panels 2 x 3 at dpi 100: ~1500 px wide
     max_panel_aspect: float = 2.0  # an elongated tile group is drawn at most twice as tall as wide
     dpi: int = 100
     prior_lw: float = 1.3
@@ -90,6 +103,7 @@ class ReviewConfig:
     scale_bar_share: float = 0.25  # the scale bar is the largest 1-2-5 length below this share of the width
     thumb_px: int = 520  # width of the picture in the HTML index (the link opens the full size)
     fuse: FuseConfig = field(default_factory=FuseConfig)  # = changedet.patches.build.PatchConfig().fuse
+    classes: ClassPanelConfig = field(default_factory=ClassPanelConfig)  # the "what is there" panels
     style: ReviewStyle = field(default_factory=ReviewStyle)
 
 
@@ -147,12 +161,9 @@ def error_raster(store: MapStore, region: str, frame: tuple[float, float, float,
 
     Returns (H, W) float64 with NaN for unobserved cells (row 0 = lowest y), and its extent
     (xmin, xmax, ymin, ymax) on cell edges, for imshow(origin='lower')."""
-    xmin, ymin, xmax, ymax = frame
-    gx0, gy0 = math.floor(xmin / tiles.CELL_SIZE), math.floor(ymin / tiles.CELL_SIZE)
-    gx1, gy1 = math.ceil(xmax / tiles.CELL_SIZE), math.ceil(ymax / tiles.CELL_SIZE)
-    grid = np.full((gy1 - gy0, gx1 - gx0), np.nan)  # (H, W)
-    extent = (gx0 * tiles.CELL_SIZE, gx1 * tiles.CELL_SIZE, gy0 * tiles.CELL_SIZE, gy1 * tiles.CELL_SIZE)
-    tids = [int(t) for t in tiles.tiles_for_bbox(xmin, ymin, xmax, ymax)]
+    gx0, gy0, shape, extent = frame_grid(frame)
+    grid = np.full(shape, np.nan)  # (H, W)
+    tids = [int(t) for t in tiles.tiles_for_bbox(*frame)]
     marks = ", ".join("?" * len(tids))
     rows = kept_evidence.error_cells(store, patch, tids) if patch is not None else store.con.execute(
         f"SELECT tile_id, cell, sum_err / traversals FROM cell_evidence WHERE region = ? AND traversals > 0 "
@@ -160,10 +171,7 @@ def error_raster(store: MapStore, region: str, frame: tuple[float, float, float,
     if not rows:
         return grid, extent
     arr = np.array(rows, dtype=np.float64)  # (R, 3)
-    x, y = tiles.cell_center(arr[:, 0].astype(np.int64), arr[:, 1].astype(np.int64))  # (R,), (R,)
-    ix = np.floor(x / tiles.CELL_SIZE).astype(np.int64) - gx0
-    iy = np.floor(y / tiles.CELL_SIZE).astype(np.int64) - gy0
-    ok = (ix >= 0) & (ix < grid.shape[1]) & (iy >= 0) & (iy < grid.shape[0])
+    iy, ix, ok = grid_index(np.array([r[0] for r in rows], np.int64), arr[:, 1], gx0, gy0, shape)
     grid[iy[ok], ix[ok]] = arr[ok, 2]
     return grid, extent
 
@@ -258,12 +266,13 @@ def _mpl_text(s: str) -> str:
 
 
 def render_patch(store: MapStore, patch: Patch, path: Path, cfg: ReviewConfig = ReviewConfig()) -> Path:
-    """Draw the four-panel picture of one patch to `path` (PNG); returns `path`."""
+    """Draw the six-panel picture of one patch to `path` (PNG); returns `path`."""
     st = cfg.style
     frame = patch_frame(patch, cfg.margin_m)
     base = base_version(store, patch)
     prior = store.elements(patch.region, base, bbox=frame)
     heat, extent = error_raster(store, patch.region, frame, patch)
+    classes, class_counts, class_extent = class_raster(store, patch.region, frame, patch)
     obs = frame_observations(store, patch.region, frame, patch_logs(patch), patch)
     area = tiles_area(patch)
     fused = fuse(clip_to_area(obs, area, cfg.fuse), cfg.fuse) if area is not None else []
@@ -271,63 +280,71 @@ def render_patch(store: MapStore, patch: Patch, path: Path, cfg: ReviewConfig = 
     w = frame[2] - frame[0]
     h = frame[3] - frame[1]
     aspect = min(max(h / w, 1.0 / cfg.max_panel_aspect), cfg.max_panel_aspect)
-    fig, axes = plt.subplots(2, 2, figsize=(2 * cfg.panel_inches + 0.8, 2 * cfg.panel_inches * aspect + 1.0),
+    fig, axes = plt.subplots(2, 3, figsize=(3 * cfg.panel_inches + 1.2, 2 * cfg.panel_inches * aspect + 1.0),
                              dpi=cfg.dpi, sharex=True, sharey=True, constrained_layout=True)
-    ax1, ax2, ax3, ax4 = axes.ravel()
+    ax_prior, ax_heat, ax_what, ax_drives, ax_patched, ax_pooled = axes.ravel()  # the module docstring's 1..6
     colour = st.class_colours
 
     # 1. prior
-    _setup(ax1, frame, patch, f"prior (version {base}): {len(prior)} elements", cfg)
+    _setup(ax_prior, frame, patch, f"prior (version {base}): {len(prior)} elements", cfg)
     for el in prior:
-        _draw(ax1, el.geom, colour[el.cls], cfg.prior_lw, fill_alpha=cfg.crossing_fill_alpha)
-    _class_legend(ax1, cfg)
+        _draw(ax_prior, el.geom, colour[el.cls], cfg.prior_lw, fill_alpha=cfg.crossing_fill_alpha)
+    _class_legend(ax_prior, cfg)
 
     # 2. erroneous evidence
     seen = int(np.isfinite(heat).sum())
-    _setup(ax2, frame, patch, f"erroneous evidence: {seen} cells observed", cfg)
+    _setup(ax_heat, frame, patch, f"erroneous evidence: {seen} cells observed", cfg)
     cmap = plt.get_cmap(st.heat_cmap).with_extremes(bad=st.unobserved)
-    im = ax2.imshow(np.ma.masked_invalid(heat), origin="lower", extent=extent, cmap=cmap, vmin=0.0,
-                    vmax=cfg.heat_vmax, interpolation="nearest", zorder=0)
-    ax2.set_facecolor(st.unobserved)
-    fig.colorbar(im, ax=ax2, shrink=0.8, label="sum_err / traversals")
+    im = ax_heat.imshow(np.ma.masked_invalid(heat), origin="lower", extent=extent, cmap=cmap, vmin=0.0,
+                        vmax=cfg.heat_vmax, interpolation="nearest", zorder=0)
+    ax_heat.set_facecolor(st.unobserved)
+    fig.colorbar(im, ax=ax_heat, shrink=0.8, label="sum_err / traversals")
     for el in prior:
-        _draw(ax2, el.geom, st.heat_overlay, 0.6, alpha=0.6, zorder=1.5)
+        _draw(ax_heat, el.geom, st.heat_overlay, 0.6, alpha=0.6, zorder=1.5)
 
-    # 3. drives: observations faint, fused bold
+    # 3. what is there, and 6. the traversals it pooled per cell
+    observed = int((class_counts > 0).sum())
+    _setup(ax_what, frame, patch, f"what is there: {observed} cells observed", cfg)
+    _setup(ax_pooled, frame, patch, f"what is there: up to {int(class_counts.max())} traversals a cell", cfg)
+    draw_class_panels(fig, ax_what, ax_pooled, classes, class_counts, class_extent, colour, st.unobserved, cfg.classes)
+    for el in prior:
+        _draw(ax_what, el.geom, st.heat_overlay, 0.6, alpha=0.6, zorder=1.5)
+
+    # 4. drives: observations faint, fused bold
     logs = sorted({o.log_id for o in obs})
-    _setup(ax3, frame, patch, f"drives: {len(logs)} logs, {len(obs)} observations, {len(fused)} fused", cfg)
+    _setup(ax_drives, frame, patch, f"drives: {len(logs)} logs, {len(obs)} observations, {len(fused)} fused", cfg)
     for o in obs:
-        _draw(ax3, o.geom, colour[o.cls], cfg.obs_lw, alpha=cfg.obs_alpha)
+        _draw(ax_drives, o.geom, colour[o.cls], cfg.obs_lw, alpha=cfg.obs_alpha)
     for f in fused:
-        _draw(ax3, f.geom, colour[f.cls], cfg.fused_lw, zorder=3)
-    _class_legend(ax3, cfg, [("observation", {"color": "#555555", "lw": cfg.obs_lw, "alpha": cfg.obs_alpha}),
-                             ("fused", {"color": "#555555", "lw": cfg.fused_lw})])
+        _draw(ax_drives, f.geom, colour[f.cls], cfg.fused_lw, zorder=3)
+    _class_legend(ax_drives, cfg, [("observation", {"color": "#555555", "lw": cfg.obs_lw, "alpha": cfg.obs_alpha}),
+                                   ("fused", {"color": "#555555", "lw": cfg.fused_lw})])
 
-    # 4. patched map
+    # 5. patched map
     touched = {op.element_id for op in patch.ops if op.kind in ("retire", "replace")}
     counts = patch.op_counts()
-    _setup(ax4, frame, patch, "patched: " + ", ".join(f"{n} {k}" for k, n in counts.items()), cfg)
+    _setup(ax_patched, frame, patch, "patched: " + ", ".join(f"{n} {k}" for k, n in counts.items()), cfg)
     for el in prior:
         if el.id not in touched:
-            _draw(ax4, el.geom, colour[el.cls], cfg.prior_lw, alpha=cfg.context_alpha,
+            _draw(ax_patched, el.geom, colour[el.cls], cfg.prior_lw, alpha=cfg.context_alpha,
                   fill_alpha=cfg.crossing_fill_alpha)
     for op in patch.ops:
         if op.kind == "retire":
-            _draw(ax4, op.old_geom, st.retired, cfg.op_lw, ls="--", zorder=3)
+            _draw(ax_patched, op.old_geom, st.retired, cfg.op_lw, ls="--", zorder=3)
         elif op.kind == "add":
-            _draw(ax4, op.geom, st.added, cfg.op_lw, zorder=4)
+            _draw(ax_patched, op.geom, st.added, cfg.op_lw, zorder=4)
         else:
-            _draw(ax4, op.old_geom, st.replaced_old, cfg.op_lw * 0.7, ls="--", zorder=3)
-            _draw(ax4, op.geom, st.replaced_new, cfg.op_lw, zorder=4)
-    ax4.legend(handles=[Line2D([], [], color=st.retired, lw=2, ls="--", label="retired"),
-                        Line2D([], [], color=st.added, lw=2, label="added"),
-                        Line2D([], [], color=st.replaced_old, lw=2, ls="--", label="replaced: old"),
-                        Line2D([], [], color=st.replaced_new, lw=2, label="replaced: new"),
-                        Line2D([], [], color="#999999", lw=2, alpha=cfg.context_alpha, label="unchanged")],
-               loc="upper left", fontsize=7, framealpha=0.85)
-    for ax in (ax3, ax4):
+            _draw(ax_patched, op.old_geom, st.replaced_old, cfg.op_lw * 0.7, ls="--", zorder=3)
+            _draw(ax_patched, op.geom, st.replaced_new, cfg.op_lw, zorder=4)
+    ax_patched.legend(handles=[Line2D([], [], color=st.retired, lw=2, ls="--", label="retired"),
+                               Line2D([], [], color=st.added, lw=2, label="added"),
+                               Line2D([], [], color=st.replaced_old, lw=2, ls="--", label="replaced: old"),
+                               Line2D([], [], color=st.replaced_new, lw=2, label="replaced: new"),
+                               Line2D([], [], color="#999999", lw=2, alpha=cfg.context_alpha, label="unchanged")],
+                      loc="upper left", fontsize=7, framealpha=0.85)
+    for ax in (ax_drives, ax_patched, ax_pooled):
         ax.set_xlabel("x (m, region frame)", fontsize=8)
-    for ax in (ax1, ax3):
+    for ax in (ax_prior, ax_drives):
         ax.set_ylabel("y (m, region frame)", fontsize=8)
 
     support = patch.provenance.get("support")
@@ -439,9 +456,10 @@ def write_index(patches: Sequence[Patch], pictures: Sequence[str], out_dir: Path
     made = datetime.now(UTC).strftime("%Y-%m-%d %H:%M UTC")
     doc = (f'<!DOCTYPE html>\n<html lang="en"><head><meta charset="utf-8"><title>{e(title)}</title>\n{_CSS}\n'
            f"</head><body>\n<h1>{e(title)}</h1>\n{more}<p>{len(patches)} patch(es), made {e(made)}. Each picture: "
-           "prior | erroneous evidence (sum_err / traversals per 0.5 m cell, grey = unobserved) | drives "
+           "prior | erroneous evidence (sum_err / traversals per 0.5 m cell, grey = unobserved) | what is there "
+           "(each cell in its strongest class's colour, white = background) above, drives "
            "(observations faint, fused bold) | patched map (retired red dashed, added green, replaced "
-           "orange dashed &rarr; blue).</p>\n<table><tr><th>patch</th><th>region</th><th>status</th><th>confidence</th>"
+           "orange dashed &rarr; blue) | traversals pooled per cell below.</p>\n<table><tr><th>patch</th><th>region</th><th>status</th><th>confidence</th>"
            "<th>support</th><th>add</th><th>retire</th><th>replace</th><th>tiles</th></tr>\n"
            + "\n".join(rows) + f"\n</table>\n{sections}\n{_SCRIPT}\n</body></html>\n")
     path = out_dir / INDEX_NAME
