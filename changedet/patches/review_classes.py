@@ -35,8 +35,9 @@ Extent = tuple[float, float, float, float]  # xmin, xmax, ymin, ymax on cell edg
 
 @dataclass(frozen=True)
 class ClassPanelConfig:
-    present_prob: float = 0.5  # a class is there when its mean probability reaches this: the sigmoid's decision
-    #                            boundary (models.vectorize line_threshold; the view cell_classes uses the same)
+    present_prob: float = 0.25  # a class is there when its mean probability reaches this: a 0.3 m line crossing a
+    #                             0.5 m cell covers ~0.6 of its samples, a corner ~0.25 (EvidenceConfig.occupied_min_mass;
+    #                             the view cell_classes uses the same)
     background: str = "#ffffff"  # observed, and no class is there
     count_cmap: str = "Blues"  # traversals pooled per cell: few = pale, many = dark blue
     count_vmin: float = 1.0  # the colour bar of the counts starts at one traversal
