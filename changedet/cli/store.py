@@ -367,7 +367,8 @@ def tiles_cmd(db: Path = typer.Option(..., "--db", help="DuckDB store file."),
 @app.command("sql")
 def sql_cmd(query: Optional[str] = typer.Argument(None, help="One SELECT statement (views: "
                                                             "tile_overview, changed_tiles, tile_evidence_summary, "
-                                                            "pending_patches, element_history, element_changes)."),
+                                                            "pending_patches, element_history, element_changes, "
+                                                            "element_evidence, cell_classes)."),
             db: Path = typer.Option(..., "--db", help="DuckDB store file (opened read-only)."),
             named: Optional[str] = typer.Option(None, "--named", help="Run a named query of sql/queries instead "
                                                 "(e.g. tiles_changed_since, patches_awaiting_review)."),
