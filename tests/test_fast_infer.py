@@ -155,6 +155,9 @@ def test_the_frame_source_on_onnx_gives_the_reference_frames(sim_log):
         _same_vectors([(v.cls, v.pts, v.score) for v in r.vectors], [(v.cls, v.pts, v.score) for v in f.vectors])
     assert agree / cells >= PACE_ARGMAX_AGREEMENT
     assert sum(len(r.vectors) for r in ref) > 0  # the vectors compared are not none at all
+    # what is there: torch gives the seg head's probabilities, the ONNX stages do not export it (none, not wrong)
+    assert all(r.class_probs is not None and r.class_probs.shape == (3, *r.observed.shape) for r in ref)
+    assert all(f.class_probs is None for f in fast)
 
 
 def test_int8_agrees_with_torch_within_its_looser_tolerances(shipped, sim_log, monkeypatch):
