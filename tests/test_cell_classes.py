@@ -281,3 +281,19 @@ def test_the_review_draws_what_is_there_beside_the_heat_map(review_db, tmp_path)
     assert _share_near(none, to_rgb(st_.unobserved), 0.03) > 0.5  # no class evidence: grey
     # observed background is white on the road band (beside the figure's white margins, in both)
     assert _share_near(panel, white, 0.01) > _share_near(none, white, 0.01) + 0.1
+
+
+def test_the_dense_networks_seg_logits_give_the_same_layer():
+    """The dense path (models/dense.py) reads the road into seg_logits (B, 3, H, W) as PriorMaskMap's seg head does:
+    the same conversion gives its frames' class_probs."""
+    from models.dense import build_dense
+    from models.dense_config import dense_config_by_name
+
+    torch.manual_seed(0)
+    net = build_dense(dense_config_by_name("tiny")).train()  # train mode: the dense outputs only, no vectorizer
+    with torch.no_grad():
+        seg = net({"sensor": torch.rand((1, 3, H, W))})["seg_logits"]
+    q = class_probs_from_logits(seg)
+    assert q.shape == (1, 3, H, W) and q.dtype == np.uint8
+    FrameOutputs(pose=(0.0, 0.0, 0.0), pace_probs=np.full((3, H, W), 1 / 3, np.float32),
+                 observed=np.ones((H, W), bool), prior_occupied=np.zeros((H, W), bool), class_probs=q[0]).validate()
