@@ -49,6 +49,7 @@ import numpy as np
 import pyarrow as pa
 
 import sql as sql_files
+from changedet.frames.descriptions import NETWORKS, PACE_NETWORK
 from mapstore import tiles
 from mapstore.elements import PED_CROSSING
 
@@ -118,16 +119,17 @@ class DecisionConfig:
     @classmethod
     def for_source(cls, name: str) -> DecisionConfig:
         """The preset for a frame source's `.name`: "oracle" -> the defaults above (set for the oracle's noise
-        floor); "model" / "pgmapnet" (PACE from PriorMaskMap either way) -> `MODEL_DECISION`."""
+        floor); a network source ("model" / "pgmapnet" / "dense", changedet.frames.descriptions) -> the preset of
+        the network whose PACE decides (`PACE_DECISIONS`; PriorMaskMap's for all three: `MODEL_DECISION`)."""
         if name == "oracle":
             return cls()
         if name in NETWORK_SOURCES:
-            return MODEL_DECISION
+            return PACE_DECISIONS[NETWORKS[name].pace]
         raise ValueError(f"no decision preset for frame source {name!r}; expected oracle or "
                          f"{' / '.join(NETWORK_SOURCES)}")
 
 
-NETWORK_SOURCES = ("model", "pgmapnet")  # frame sources whose PACE comes from the network (changedet.frames.network, pg_source)
+NETWORK_SOURCES = tuple(NETWORKS)  # frame sources whose PACE comes from a network (changedet.frames.descriptions)
 
 # Decisions for network frames (PriorMaskMap PACE), calibrated on the TRAINING geography only (the validation
 # maps in shared/data are the test set and were not used), for the shipped checkpoint (the nightly recipe,
@@ -151,6 +153,8 @@ MODEL_DECISION = DecisionConfig(
     # hit / false-alarm rates stay the oracle's: with these floors the measured false-alarm rate per vote is
     # ~0.001 (< the 0.05 assumed), so each vote is weighed conservatively
 )
+# the preset of each network whose PACE decides (`NetworkDescription.pace`): the floors are calibrated for its noise
+PACE_DECISIONS: dict[str, DecisionConfig] = {PACE_NETWORK: MODEL_DECISION}
 # Whether runs on network frames decide with MODEL_DECISION by default (`default_decision`). On, as a product
 # rule: a missed change leaves the prior as it was (later nights add evidence), a false update corrupts it. The
 # real maps' figures with this preset are in docs/results.md "Nightly recipe (issue 15)". The thresholds were

@@ -43,14 +43,14 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from changedet.frames.descriptions import PRIORMASKMAP
 from changedet.frames.fast_infer import BACKENDS, file_sha256, network_for, warn_once
 from changedet.frames.logs import DriveLog, LogError, read_ground_truth
 from changedet.frames.outputs import FrameOutputs, FrameVector, class_probs_from_logits
-from changedet.paths import ROOT
 from mapstore.window import WindowIndex
 from models.bev import DEFAULT_GRID, NUM_POINTS, nearest_first, rasterize, resample_polyline
 
-DEFAULT_CHECKPOINT = ROOT / "models" / "weights" / "priormaskmap_tiny.pt"
+DEFAULT_CHECKPOINT = PRIORMASKMAP.default_checkpoint
 FRAME_SOURCES = ("model", "oracle")
 INFER_BACKENDS = BACKENDS  # "torch" (the reference), "onnx" and "onnx-int8" (changedet.frames.fast_infer)
 
@@ -204,9 +204,9 @@ def prior_inputs(prior_vectors: list, cfg: InferConfig = InferConfig(), grid=DEF
 class ModelFrameSource:
     """The PriorMaskMap network as a frame source (CPU by default); the checkpoint loads on first use."""
 
-    name = "model"
-    vectors = "priormaskmap"
-    needs_context = False
+    name = PRIORMASKMAP.name
+    vectors = PRIORMASKMAP.vectors
+    needs_context = PRIORMASKMAP.needs_context
 
     def __init__(self, checkpoint: str | Path | None = None, config: InferConfig = InferConfig(),
                  device: str = "cpu"):
@@ -258,6 +258,16 @@ class ModelFrameSource:
 
         return postprocess(outputs, self.config.score_threshold)
 
+    def batch_perception(self, poses: list, sensor, outputs: dict, context: Any, state: Any
+                         ) -> tuple[list[list[tuple[int, np.ndarray, float]]], np.ndarray | None]:
+        """What the road looks like in one batch: the vectors (`batch_vectors`) and the per-cell class
+        probabilities (B, 3, H, W) uint8 (`class_probs_from_logits` of PriorMaskMap's `seg_logits`; None on
+        the ONNX backends, which do not export the seg head). A source with its own perception network
+        (changedet.frames.dense_source) gives both from it."""
+        seg = outputs.get("seg_logits")  # (B, 3, H, W)
+        classes = class_probs_from_logits(seg) if seg is not None else None
+        return self.batch_vectors(poses, sensor, outputs, context, state), classes
+
     def frames(self, log: DriveLog, prior: WindowIndex, context: Any = None) -> list[FrameOutputs]:
         import torch
 
@@ -282,9 +292,7 @@ class ModelFrameSource:
                 res = network(batch)
                 probs = res["pace_logits"].float().softmax(dim=1).cpu().numpy()  # (B, 3, H, W)
                 beta = res["beta"].float().cpu().numpy()[:, 0]  # (B, H, W)
-                seg = res.get("seg_logits")  # (B, 3, H, W); the ONNX stages do not export the seg head
-                classes = class_probs_from_logits(seg) if seg is not None else None  # (B, 3, H, W) uint8
-                dets = self.batch_vectors(poses, batch["sensor"], res, context, state)
+                dets, classes = self.batch_perception(poses, batch["sensor"], res, context, state)  # classes (B, 3, H, W)
             for j, i in enumerate(idx):
                 out.append(FrameOutputs(
                     pose=poses[j], pace_probs=np.ascontiguousarray(probs[j], dtype=np.float32),

@@ -46,6 +46,7 @@ import numpy as np
 import shapely
 
 import sql as sql_files
+from changedet.frames.descriptions import PGMAPNET, missing_checkpoint, parse_spec
 from changedet.frames.logs import DriveLog, LogError
 from changedet.frames.network import (
     _MODEL_CACHE,
@@ -54,7 +55,6 @@ from changedet.frames.network import (
     InferConfig,
     ModelFrameSource,
 )
-from changedet.paths import ROOT
 from changedet.synth.pg_inputs import PGInputConfig
 from changedet.synth.sd_anchors import AnchorConfig, anchor_arrays, sd_anchor_elements, window_vectors
 from changedet.synth.sdmap import NO_OFFSET, SDMapConfig, map_sd_roads
@@ -62,8 +62,8 @@ from mapstore.elements import DIVIDER, Lane, MapElement, SDRoad
 from mapstore.window import WindowIndex
 from models.bev import DEFAULT_GRID, BEVGrid, rasterize
 
-DEFAULT_PG_CHECKPOINT = ROOT / "models" / "weights" / "pgmapnet_tiny.pt"
-PG_SPEC = "pgmapnet"  # `--model pgmapnet` or `--model pgmapnet:PATH` on the command line
+DEFAULT_PG_CHECKPOINT = PGMAPNET.default_checkpoint
+PG_SPEC = PGMAPNET.spec  # `--model pgmapnet` or `--model pgmapnet:PATH` on the command line
 SD_SOURCES = ("store", "derived", "none")
 
 
@@ -80,18 +80,10 @@ class PGSourceConfig:
 
 
 def parse_pg_spec(value: str | Path | None) -> Path | None:
-    """'pgmapnet' -> the default PGMapNet checkpoint, 'pgmapnet:PATH' -> PATH, anything else -> None."""
-    if value is None:
-        return None
-    text = str(value)
-    if text == PG_SPEC:
-        return DEFAULT_PG_CHECKPOINT
-    if text.startswith(PG_SPEC + ":"):
-        path = text[len(PG_SPEC) + 1:]
-        if not path:
-            raise ValueError(f"--model {text!r}: give the checkpoint after 'pgmapnet:' (or just 'pgmapnet')")
-        return Path(path)
-    return None
+    """'pgmapnet' -> the default PGMapNet checkpoint, 'pgmapnet:PATH' -> PATH, anything else -> None
+    (`changedet.frames.descriptions.parse_spec` for PGMapNet only)."""
+    parsed = parse_spec(value)
+    return parsed[1] if parsed is not None and parsed[0] is PGMAPNET else None
 
 
 # ---------------------------------------------------------------- the region's SD layer and memory
@@ -198,8 +190,7 @@ def load_pg_checkpoint(path: str | Path):
     FrameSourceError when the file is missing or unusable, or holds another network."""
     path = Path(path)
     if not path.is_file():
-        raise FrameSourceError(f"no PGMapNet checkpoint at {path}; train one with "
-                               f"`changedet train --model pgmapnet --config tiny --out {path} --minutes M`")
+        raise FrameSourceError(missing_checkpoint(PGMAPNET, path))
     from changedet.frames.model_zoo import is_pgmapnet, load_network, network_grid
 
     try:
@@ -231,9 +222,9 @@ class _Temporal:
 class PGFrameSource(ModelFrameSource):
     """PriorMaskMap for PACE and beta (decisions), PGMapNet for the vectors; both load on first use."""
 
-    name = "pgmapnet"
-    vectors = "pgmapnet"
-    needs_context = True  # the SD map and the memory come from the store, through the PriorSnapshot
+    name = PGMAPNET.name
+    vectors = PGMAPNET.vectors
+    needs_context = PGMAPNET.needs_context  # the SD map and the memory come from the store, through the PriorSnapshot
 
     def __init__(self, pg_checkpoint: str | Path | None = None, checkpoint: str | Path | None = None,
                  config: InferConfig = InferConfig(), device: str = "cpu"):

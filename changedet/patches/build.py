@@ -53,6 +53,7 @@ from shapely.geometry.base import BaseGeometry
 from shapely.ops import substring
 
 import sql as sql_files
+from changedet.frames.descriptions import NETWORKS
 from changedet.patches.cell_crossings import CellCrossingConfig, painted_crossings
 from changedet.patches.fuse import FuseConfig, FusedElement, ObservedVector, clip_to_area, fuse
 from changedet.patches.lifecycle import save_patch, supersede
@@ -81,7 +82,7 @@ class PatchConfig:
     retire_vec_seen_share: float = 0.5  # a drive "looked at" an element when it saw half of it (inside the group) well
     retire_vec_missing_share: float = 0.8  # ... and "did not see it" when >= 80 % of that had no vector of its near
     retire_vec_max_seen_by: float = 0.25  # at most a quarter of the drives that looked may have seen it
-    retire_by_vectors: bool = True  # off for sources whose vectors do not decide (`for_source`: PGMapNet's)
+    retire_by_vectors: bool = True  # off for sources whose vectors do not decide (`patch_config_for_source`)
     # a line (not a crossing) retired on its cells also needs the drives' vectors not to contradict: when >=
     # retire_min_traversals drives looked at it, at least this share of them drew nothing there. On network
     # frames the deleted dividers of the training towns read 0.31-0.52 erroneous, below retire_min_err_share, so
@@ -119,9 +120,11 @@ class PatchConfig:
 
 
 def patch_config_for_source(name: str) -> PatchConfig:
-    """The patch defaults for a frame source's `.name`: retiring by vectors off for "pgmapnet", whose vectors
-    build patches but do not decide (issue 8: decisions come from PriorMaskMap's PACE)."""
-    return PatchConfig(retire_by_vectors=name != "pgmapnet")
+    """The patch defaults for a frame source's `.name`: retiring by vectors off for a network whose vectors
+    build patches but do not decide (`NetworkDescription.vectors_decide`, changedet.frames.descriptions: PGMapNet's,
+    issue 8, and the dense network's; decisions come from PriorMaskMap's PACE); on for the others and the oracle."""
+    desc = NETWORKS.get(name)
+    return PatchConfig(retire_by_vectors=desc is None or desc.vectors_decide)
 
 
 # ---------------------------------------------------------------- tile groups
