@@ -202,7 +202,7 @@ def test_bench_changes_reports_the_vector_source(world, capsys):
     assert set(g) == {"median_m", "p90_m", "n", "unmatched"} and g["n"] == res["patch_geometry_error"]["n"]
     assert "patch_geometry_error_priormaskmap" not in res
     json.dumps(res)
-    for args, msg in ((["--frames", "oracle", "--vectors", "pgmapnet"], "need --frames model"),
-                      (["--frames", "model", "--vectors", "bogus"], "--vectors must be one of")):
+    for args, msg, exit_code in ((["--frames", "oracle", "--vectors", "pgmapnet"], "need --frames model", 1),
+                                 (["--frames", "model", "--vectors", "bogus"], "--vectors must be one of", 2)):
         code, out, err = run_cli(["bench", "changes", "--map", "procedural", "--changes", "1", *args], capsys)
-        assert code == 1 and msg in err + out, (args, out, err)
+        assert code == exit_code and msg in err + out, (args, out, err)  # an unknown --vectors: usage (2)

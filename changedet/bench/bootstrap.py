@@ -8,9 +8,11 @@
    `MapStore.is_bootstrap` holds;
 2. the true world is the HD map itself (no change), and the fleet drives `drives_per_night` random
    routes a night in it (`changedet.synth.simulate`);
-3. per night the nightly flow runs with auto-apply (PGMapNet's vectors: the flow picks them for a
-   bootstrap region, changedet.frames.sources.model_for_run) and writes the region's map as patches
-   (changedet.patches.bootstrap);
+3. per night the nightly flow runs with auto-apply and writes the region's map as patches
+   (changedet.patches.bootstrap) from the vectors of `model`: PGMapNet's by default (the flow picks them for
+   a bootstrap region, changedet.frames.sources.model_for_run), or the dense network's ("dense[:PATH]",
+   `changedet bench bootstrap --vectors dense[:PATH]`: the sensor alone, changedet.frames.dense_source);
+   its checkpoints are loaded before anything is written, so a missing one fails in one line;
 4. after each night the region's current map is scored against the true world on fixed windows: every
    `score_every`-th pose of all the nights' drives (the same windows every night, so the rows compare),
    with `changedet.bench.metrics.window_ap` (chamfer AP at 0.5 / 1.0 / 1.5 m, the evaluator's matching;
@@ -89,12 +91,18 @@ def run_bootstrap(night_runner: NightRunner, truth: ImportResult, out: str | Pat
                   model: str | Path | None = None, console: Console | None = None) -> dict[str, Any]:
     """Map `truth`'s region from its SD layer and nights of drives (module doc) into `out` (replaced).
 
-    Returns {"region", "sd_roads", "windows", "nights": [row per night: logs, elements, mAP, AP / precision /
-    recall per class, seconds], "patches": {status: count}, "versions", "seconds"}."""
+    model: the runs' --model (None: PGMapNet's vectors, as the flow picks them; "dense[:PATH]": the dense
+    network's). Returns {"region", "sd_roads", "windows", "vectors" (the network whose vectors mapped it, from the
+    runs' reports), "nights": [row per night: logs, elements, mAP, AP / precision / recall per class, seconds],
+    "patches": {status: count}, "versions", "seconds"}. FrameSourceError before anything is written when a
+    checkpoint is missing."""
+    from changedet.frames.sources import make_source, model_for_run
     from changedet.patches.lifecycle import list_patches
 
     con = console or Console()
     t_all = time.perf_counter()
+    source = make_source("model", model_for_run("model", model, bootstrap=True))
+    source.check()  # a missing checkpoint fails before any log is simulated (the flow checks it again, cached)
     out = Path(out)
     remove_outputs(out, ["bootstrap.duckdb", "bootstrap.duckdb.wal", "logs", "logs.gt", "runs"])
     out.mkdir(parents=True, exist_ok=True)
@@ -112,18 +120,21 @@ def run_bootstrap(night_runner: NightRunner, truth: ImportResult, out: str | Pat
     poses = score_poses(scenario, cfg.score_every)
     rows: list[dict[str, Any]] = []
     n_logs = 0
+    vectors = source.vectors
     for k in range(1, cfg.nights + 1):
         t = time.perf_counter()
         with con.status(f"night {k}/{cfg.nights}: simulating {len(scenario.night_plan(k))} drives ..."):
             n_logs += len(write_night(scenario, logs, k))
         with con.status(f"night {k}/{cfg.nights}: the nightly flow ..."):
-            night_runner(db=db, logs=logs, frames="model", model=model, auto_apply=True, out=out / "runs" / f"night-{k}")
+            report = night_runner(db=db, logs=logs, frames="model", model=model, auto_apply=True,
+                                  out=out / "runs" / f"night-{k}")
+        vectors = report["run"]["vectors"]
         with MapStore.open(db, read_only=True) as store:
             current = store.elements(region)
         q = metrics.window_ap(current, scenario.true_elements, poses)
         rows.append(_row(k, n_logs, current, q, time.perf_counter() - t))
         r = rows[-1]
-        con.print(f"night {k}: {n_logs} logs so far; the map has {r['elements']} elements "
+        con.print(f"night {k} ({vectors} vectors): {n_logs} logs so far; the map has {r['elements']} elements "
                   f"({', '.join(f'{v} {n}' for n, v in r['by_class'].items())}); mAP against the truth "
                   f"{r['mAP']:.1f} ({', '.join(f'{n} {v:.1f}' for n, v in r['AP'].items())}) ({r['seconds']:.0f} s)")
     with MapStore.open(db, read_only=True) as store:
@@ -136,7 +147,8 @@ def run_bootstrap(night_runner: NightRunner, truth: ImportResult, out: str | Pat
         table.add_row(str(r["night"]), str(r["logs"]), str(r["elements"]), f"{r['mAP']:.1f}",
                       *[f"{r['AP'][n]:.1f}" for n in CLASS_NAMES])
     con.print(table)
-    return {"region": region, "source": truth.source, "sd_roads": len(roads), "windows": len(poses), "nights": rows,
+    return {"region": region, "source": truth.source, "sd_roads": len(roads), "windows": len(poses),
+            "vectors": vectors, "nights": rows,
             "patches": {s: sum(p.status == s for p in patches) for s in sorted({p.status for p in patches})},
             "versions": versions, "seconds": round(time.perf_counter() - t_all, 1), "config": cfg.__dict__}
 

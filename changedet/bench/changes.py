@@ -16,8 +16,9 @@
      (copy-prior) and after the update, patch geometry error and retire accuracy.
 
 With `frames="model"`, `vectors` picks the network whose vectors build the patches: "priormaskmap" (the
-one that also gives PACE) or "pgmapnet" / "pgmapnet:PATH" (`changedet.frames.pg_source.PGFrameSource`: PACE
-still from PriorMaskMap). The patch geometry error is also reported under a key naming that source,
+one that also gives PACE), "pgmapnet" / "pgmapnet:PATH" (`changedet.frames.pg_source.PGFrameSource`) or
+"dense" / "dense:PATH" (`changedet.frames.dense_source.DenseFrameSource`, the sensor alone); PACE still from
+PriorMaskMap. The patch geometry error is also reported under a key naming that source,
 ``patch_geometry_error_<source>`` (source "oracle" with oracle frames), so runs with either compare.
 
 It returns one JSON-able dict (the CLI `changedet bench changes` prints it). Nothing outside the
@@ -39,9 +40,9 @@ import shapely
 from changedet.bench import metrics as M
 from changedet.decide import MODEL_DECISION, DecisionConfig, default_decision
 from changedet.frames.network import InferConfig, ModelFrameSource
-from changedet.frames.pg_source import PG_SPEC, PGFrameSource, parse_pg_spec
+from changedet.frames.descriptions import PRIORMASKMAP, SpecError, parse_spec, spec_words
 from changedet.frames.snapshot import PriorSnapshot
-from changedet.frames.sources import make_source
+from changedet.frames.sources import make_source, network_source
 from changedet.night import NightConfig, discover_logs, merge_results, run_log, tile_states, update_region
 from changedet.patches.build import patch_config_for_source
 from changedet.patches.lifecycle import list_patches
@@ -52,7 +53,7 @@ from mapstore.importers import ImportResult, drop_copies, reproject
 from mapstore.store import MapStore
 
 REGION = "bench"
-VECTOR_SOURCES = ("priormaskmap", PG_SPEC)  # --vectors (also "pgmapnet:PATH")
+VECTOR_SOURCES = tuple(spec_words())  # --vectors: priormaskmap, pgmapnet, dense (also pgmapnet:PATH, dense:PATH)
 
 
 @dataclass(frozen=True)
@@ -193,17 +194,19 @@ def _states(store: MapStore, region: str, which: tuple[str, ...]) -> set[int]:
 def vector_source(frames: str, vectors: str, checkpoint: str | Path | None = None, seed: int = 0,
                   backend: str = "torch"):
     """(frame source, name of the vector source) for `frames` ("model" | "oracle") and `vectors`
-    ("priormaskmap" | "pgmapnet" | "pgmapnet:PATH"), the network on inference path `backend`
-    (`InferConfig.backend`); ValueError for an unknown or impossible choice."""
-    pg = parse_pg_spec(vectors)
-    if pg is None and vectors != "priormaskmap":
-        raise ValueError(f"--vectors must be one of {', '.join(VECTOR_SOURCES)} (or pgmapnet:PATH), got {vectors!r}")
-    if pg is None:
+    ("priormaskmap" | "pgmapnet[:PATH]" | "dense[:PATH]", changedet.frames.descriptions), the network on
+    inference path `backend` (`InferConfig.backend`); SpecError for an unknown `vectors`, ValueError for an
+    impossible choice."""
+    parsed = parse_spec(vectors, "--vectors")
+    if parsed is None and vectors != PRIORMASKMAP.spec:
+        raise SpecError(f"--vectors must be one of {', '.join(spec_words(with_path=True))}, got {vectors!r}")
+    if parsed is None:
         source = make_source(frames, checkpoint, seed, backend)
-        return source, ("oracle" if frames == "oracle" else "priormaskmap")
+        return source, ("oracle" if frames == "oracle" else PRIORMASKMAP.vectors)
+    desc, path = parsed
     if frames != "model":
-        raise ValueError(f"--vectors {vectors}: PGMapNet vectors need --frames model (got --frames {frames})")
-    return PGFrameSource(pg, checkpoint, InferConfig(backend=backend)), PG_SPEC
+        raise ValueError(f"--vectors {vectors}: {desc.title} vectors need --frames model (got --frames {frames})")
+    return network_source(desc, path, checkpoint, InferConfig(backend=backend)), desc.vectors
 
 
 def run_change_benchmark(map_source: str | Sequence[str], n_changes: int, traversals: int, seed: int = 0,
@@ -272,7 +275,7 @@ def _run(sources: list[str], n_changes: int, traversals: int, seed: int, frames:
             timings["simulate"] += time.perf_counter() - t
             t = time.perf_counter()
             disc = discover_logs(store, logs)
-            snap = PriorSnapshot.from_store(store, REGION, context=isinstance(source, PGFrameSource))
+            snap = PriorSnapshot.from_store(store, REGION, context=source.needs_context)
             results = [run_log(snap, p, source, cfg.night.evidence, cfg.night.infer) for p in disc.pending]
             timings["process"] += time.perf_counter() - t
             t = time.perf_counter()

@@ -123,10 +123,13 @@ def bench_changes_cmd(
     frames: str = typer.Option("oracle", "--frames", help="Frame source: oracle or model."),
     checkpoint: Optional[Path] = typer.Option(None, "--checkpoint", help="Model checkpoint (default: the shipped one)."),
     vectors: str = typer.Option("priormaskmap", "--vectors", help="With --frames model, the network whose vectors "
-                                "build patches: priormaskmap or pgmapnet[:PATH] (PACE stays PriorMaskMap's)."),
+                                "build patches: priormaskmap, pgmapnet[:PATH] or dense[:PATH] (PACE stays "
+                                "PriorMaskMap's)."),
     backend: str = typer.Option("torch", "--backend", help="With --frames model, the network's inference path: "
                                 "torch (the reference), onnx or onnx-int8 (ONNX Runtime, CPU)."),
     random_drives: int = typer.Option(2, "--random-drives", help="Random routes per night (false-alarm control)."),
+    duration: float = typer.Option(30.0, "--duration", help="Seconds per drive (2 frames a second; "
+                                   "ChangeBenchConfig.duration_s)."),
     mix: Optional[str] = typer.Option(None, "--mix", help="Change types and weights, TYPE=WEIGHT,... (e.g. lane_addition=1,delete_crosswalk=2); default: the TbV mix."),
     keep: Optional[Path] = typer.Option(None, "--keep", help="Keep the store, logs and truth in this folder."),
     as_json: bool = typer.Option(False, "--json"),
@@ -135,6 +138,7 @@ def bench_changes_cmd(
     import torch
 
     from changedet.bench.changes import ChangeBenchConfig, run_change_benchmark
+    from changedet.frames.descriptions import SpecError
     from changedet.frames.network import INFER_BACKENDS, FrameSourceError
     from changedet.synth.mix import parse_mix
 
@@ -146,11 +150,13 @@ def bench_changes_cmd(
     if random_drives < 0:
         fail(f"--random-drives must be >= 0, got {random_drives}")
     try:
-        bench_cfg = ChangeBenchConfig(random_drives_per_night=random_drives,
+        bench_cfg = ChangeBenchConfig(random_drives_per_night=random_drives, duration_s=duration,
                                       mix=parse_mix(mix) if mix is not None else None)
         res = run_change_benchmark(map_paths if len(map_paths) > 1 else map_paths[0], changes, traversals, seed,
                                    frames, bench_cfg,
                                    checkpoint=checkpoint, workdir=keep, vectors=vectors, backend=backend)
+    except SpecError as e:  # raised before anything is simulated
+        usage(str(e))
     except (ValueError, FileNotFoundError, FrameSourceError) as e:
         fail(str(e))
     if as_json:
@@ -183,6 +189,9 @@ def bench_bootstrap_cmd(
     seed: int = typer.Option(0, "--seed"),
     model: Optional[str] = typer.Option(None, "--model", help="pgmapnet:PATH for another PGMapNet checkpoint "
                                         "(default: the shipped one)."),
+    vectors: Optional[str] = typer.Option(None, "--vectors", help="The network whose vectors map the region: "
+                                          "pgmapnet[:PATH] (default) or dense[:PATH] (the sensor alone; default "
+                                          "models/weights/dense_tiny.pt). PACE stays PriorMaskMap's."),
     out: Optional[Path] = typer.Option(None, "--out", help="Folder for the store, logs and truth (default: a temporary one)."),
     verbose: bool = typer.Option(False, "--verbose", help="Show Prefect's own logs."),
     as_json: bool = typer.Option(False, "--json"),
@@ -195,10 +204,19 @@ def bench_bootstrap_cmd(
     from changedet.bench.bootstrap import BootstrapRunConfig, run_bootstrap
     from changedet.bench.changes import read_map_source
     from changedet.cli.app import _quiet_prefect
+    from changedet.frames.descriptions import SpecError
     from changedet.frames.network import FrameSourceError
+    from changedet.frames.sources import bootstrap_model
     from flows.nightly import run_nightly
 
     _quiet_prefect(verbose)
+    if model is not None and vectors is not None:
+        usage("--model pgmapnet:PATH is --vectors pgmapnet:PATH: give one of them")
+    if vectors is not None:
+        try:
+            model = bootstrap_model(vectors)
+        except SpecError as e:
+            usage(str(e))
     try:
         cfg = BootstrapRunConfig(nights=nights, drives_per_night=drives, duration_s=duration, seed=seed)
         truth = read_map_source(map_path, "bootstrap")

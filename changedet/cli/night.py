@@ -196,7 +196,8 @@ def run_cmd(db: Path = typer.Option(..., "--db", help="DuckDB store (the flow is
             auto_apply: bool = typer.Option(False, "--auto-apply", help="Apply approved patches as map versions."),
             model: Optional[str] = typer.Option(None, "--model", help="PriorMaskMap checkpoint (default: the shipped "
                                                 "models/weights/priormaskmap_tiny.pt), or pgmapnet[:PATH]: PGMapNet "
-                                                "(default models/weights/pgmapnet_tiny.pt) gives the vectors that "
+                                                "(default models/weights/pgmapnet_tiny.pt), or dense[:PATH]: the dense "
+                                                "network (default models/weights/dense_tiny.pt) gives the vectors that "
                                                 "build patches, PACE decisions still from PriorMaskMap."),
             frames: str = typer.Option("model", "--frames", help="Frame source: model or oracle (simulated logs)."),
             backend: str = typer.Option("torch", "--backend", help="Network inference path (model frames): torch "
@@ -230,6 +231,12 @@ def run_cmd(db: Path = typer.Option(..., "--db", help="DuckDB store (the flow is
         usage(f"--backend must be one of {', '.join(INFER_BACKENDS)}, got {backend!r}")
     if backend != "torch" and frames != "model":
         usage(f"--backend {backend} needs --frames model (the oracle runs no network)")
+    from changedet.frames.descriptions import SpecError, parse_spec
+
+    try:
+        parse_spec(model)  # "dense:" / "pgmapnet:" with no path
+    except SpecError as e:
+        usage(str(e))
     try:
         report = run_nightly(db, logs, runner=runner, workers=workers, address=address, auto_apply=auto_apply,
                              frames=frames, model=model, out=out, seed=seed, wait_s=wait_s, backend=backend)
@@ -338,6 +345,8 @@ def demo_cmd(out: Optional[Path] = typer.Option(None, "--out", help="Demo folder
              verbose: bool = typer.Option(False, "--verbose", help="Show Prefect's own logs."),
              bootstrap: bool = typer.Option(False, "--bootstrap", help="The other demo: Helsinki with no HD map, only "
                                             "its OSM road layer; three nights of drives map it (PGMapNet)."),
+             vectors: Optional[str] = typer.Option(None, "--vectors", help="With --bootstrap, the network whose "
+                                                   "vectors map the region: pgmapnet[:PATH] (default) or dense[:PATH]."),
              as_json: bool = typer.Option(False, "--json", help="Print the demo's results as JSON at the end.")) -> None:
     """The built-in demo: Helsinki from OpenStreetMap, real-world changes, several nights of drives, the nightly flow."""
     _quiet_prefect(verbose)
@@ -345,16 +354,27 @@ def demo_cmd(out: Optional[Path] = typer.Option(None, "--out", help="Demo folder
     from changedet.frames.network import FRAME_SOURCES, FrameSourceError
     from flows.nightly import run_nightly
 
+    if vectors is not None and not bootstrap:
+        usage("--vectors picks the network that maps the region of --bootstrap: use it with --bootstrap")
     if bootstrap:
         from rich.console import Console
 
         from changedet.bench.demo import run_bootstrap_demo
+        from changedet.frames.descriptions import SpecError
+        from changedet.frames.sources import bootstrap_model
 
         if frames == "oracle":
             usage("--bootstrap maps the region from PGMapNet's vectors: it needs --frames model")
+        if model is not None and vectors is not None:
+            usage("--model PATH is --vectors pgmapnet:PATH: give one of them")
+        spec = None if model is None else f"pgmapnet:{model}"
+        if vectors is not None:
+            try:
+                spec = bootstrap_model(vectors)
+            except SpecError as e:
+                usage(str(e))
         try:
-            res = run_bootstrap_demo(run_nightly, out=out, model=None if model is None else f"pgmapnet:{model}",
-                                     console=Console(stderr=as_json))
+            res = run_bootstrap_demo(run_nightly, out=out, model=spec, console=Console(stderr=as_json))
         except FrameSourceError as e:
             fail(str(e))
         if as_json:

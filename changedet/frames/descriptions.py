@@ -10,7 +10,7 @@ source read the region's SD layer and memory; can it map a region with no HD map
 registers itself. The oracle is no network (ground truth plus noise) and has none.
 
     describe(name)             -> NetworkDescription of a source name (ValueError naming the known ones)
-    parse_spec(value)          -> (description, checkpoint Path) for "WORD" / "WORD:PATH" of a network with a
+    parse_spec(value, option)  -> (description, checkpoint Path) for "WORD" / "WORD:PATH" of a network with a
                                   spec word, None for anything else (a plain PriorMaskMap checkpoint path);
                                   SpecError (a ValueError) for "WORD:" with no path
     missing_checkpoint(d, p)   -> the one-line message for a checkpoint that is not there
@@ -96,10 +96,10 @@ def spec_words(with_path: bool = False) -> list[str]:
     return [d.spec + ("[:PATH]" if with_path and d.takes_path else "") for d in NETWORKS.values()]
 
 
-def parse_spec(value: str | Path | None) -> tuple[NetworkDescription, Path] | None:
+def parse_spec(value: str | Path | None, option: str = "--model") -> tuple[NetworkDescription, Path] | None:
     """'WORD' -> (its description, its default checkpoint), 'WORD:PATH' -> (its description, PATH), for the
     networks that take a path (pgmapnet, dense); None for anything else (no value, or a checkpoint path).
-    SpecError for 'WORD:' with no path."""
+    SpecError for 'WORD:' with no path (the message names `option`)."""
     if value is None:
         return None
     text = str(value)
@@ -111,7 +111,7 @@ def parse_spec(value: str | Path | None) -> tuple[NetworkDescription, Path] | No
         if text.startswith(d.spec + ":"):
             path = text[len(d.spec) + 1:]
             if not path:
-                raise SpecError(f"{text!r}: give the checkpoint after '{d.spec}:' (or just '{d.spec}')")
+                raise SpecError(f"{option} {text!r}: give the checkpoint after '{d.spec}:' (or just '{d.spec}')")
             return d, Path(path)
     return None
 

@@ -68,7 +68,7 @@ def bootstrap_model(vectors: str | Path | None) -> str:
     pgmapnet[:PATH], dense[:PATH]) as given; SpecError for anything else."""
     if vectors is None:
         return PG_SPEC
-    parsed = parse_spec(vectors)
+    parsed = parse_spec(vectors, "--vectors")
     if parsed is None or not parsed[0].maps_without_prior:
         words = [d.spec + "[:PATH]" for d in NETWORKS.values() if d.maps_without_prior and d.takes_path]
         raise SpecError(f"--vectors must be one of {', '.join(words)} for a region with no HD map, got {str(vectors)!r}")
