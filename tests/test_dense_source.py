@@ -47,9 +47,9 @@ from changedet.synth.mix import ChangeMix
 from changedet.synth.procedural import procedural_world
 from changedet.synth.simulate import SimulateConfig, simulate
 from mapstore.crs import tmerc_region
+from mapstore.elements import DIVIDER
 from mapstore.importers import ImportResult
 from mapstore.store import MapStore
-from mapstore.elements import DIVIDER
 from models.bev import NUM_POINTS
 from models.config import tiny as pmm_tiny
 from models.dense import DenseNet

@@ -39,8 +39,8 @@ import shapely
 
 from changedet.bench import metrics as M
 from changedet.decide import MODEL_DECISION, DecisionConfig, default_decision
-from changedet.frames.network import InferConfig, ModelFrameSource
 from changedet.frames.descriptions import PRIORMASKMAP, SpecError, parse_spec, spec_words
+from changedet.frames.network import InferConfig, ModelFrameSource
 from changedet.frames.snapshot import PriorSnapshot
 from changedet.frames.sources import make_source, network_source
 from changedet.night import NightConfig, discover_logs, merge_results, run_log, tile_states, update_region

@@ -24,7 +24,13 @@ import numpy as np
 
 from changedet.frames.descriptions import DENSE, missing_checkpoint
 from changedet.frames.logs import DriveLog, LogError
-from changedet.frames.network import _MODEL_CACHE, _MODEL_LOCK, FrameSourceError, InferConfig, ModelFrameSource
+from changedet.frames.network import (
+    _MODEL_CACHE,
+    _MODEL_LOCK,
+    FrameSourceError,
+    InferConfig,
+    ModelFrameSource,
+)
 from changedet.frames.outputs import quantize_class_probs
 from models.vectorize import VectorizeConfig, vectorize
 
@@ -106,7 +112,6 @@ class DenseFrameSource(ModelFrameSource):
         if tuple(log.sensor.shape[1:]) != want:
             raise LogError(f"log {log.log_id}: sensor frames {tuple(log.sensor.shape[1:])}, the dense network "
                            f"takes {want}")
-        return None
 
     def batch_perception(self, poses: list, sensor, outputs: dict, context: Any, state: Any
                          ) -> tuple[list[list[tuple[int, np.ndarray, float]]], np.ndarray]:

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from changedet.frames.dense_source import DenseFrameSource
+from changedet.frames.descriptions import DENSE, NETWORKS, PGMAPNET, NetworkDescription, SpecError, parse_spec
 from changedet.frames.network import (
     DEFAULT_CHECKPOINT,
     FRAME_SOURCES,
@@ -12,8 +14,6 @@ from changedet.frames.network import (
     ModelFrameSource,
     OracleFrameSource,
 )
-from changedet.frames.dense_source import DenseFrameSource
-from changedet.frames.descriptions import DENSE, NETWORKS, PGMAPNET, NetworkDescription, SpecError, parse_spec
 from changedet.frames.pg_source import PG_SPEC, PGFrameSource
 
 # the frame source of each network that gives the vectors beside PriorMaskMap's PACE (descriptions.NETWORKS)
