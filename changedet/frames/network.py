@@ -20,6 +20,10 @@ observations; only PGMapNet reads it):
 * `PGFrameSource(pg_checkpoint)` (`changedet.frames.pg_source`) - the same PriorMaskMap for PACE and beta (the
   decisions), PGMapNet for the vectors (the patches). `make_source("model", "pgmapnet")` or
   `"pgmapnet:PATH"` selects it: what `changedet run --model pgmapnet[:PATH]` passes through the flow.
+* `DenseFrameSource(dense_checkpoint)` (`changedet.frames.dense_source`) - the same PriorMaskMap for PACE and
+  beta, the dense network (models/dense.py, the sensor alone) for the vectors and `class_probs`;
+  `make_source("model", "dense")` or `"dense:PATH"` (`changedet run --model dense[:PATH]`). What each network
+  reads, gives and decides is `changedet.frames.descriptions.NETWORKS`.
 * `OracleFrameSource()` - `changedet.frames.oracle` on the log's ground truth (kept beside the log,
   `changedet.frames.logs.read_ground_truth`) and the same prior window: for tests, benchmarks of the
   aggregation, and `changedet run --frames oracle` on simulated logs. Its noise is seeded per log

@@ -14,6 +14,7 @@ A bootstrap region (`MapStore.is_bootstrap`: an SD road layer and no imported HD
   no sign of paint a map lacks).
 * **what the network sees**: PGMapNet's memory is the region's current map (the fused, vetted result of
   the earlier nights; `changedet.frames.pg_source.RegionContext`), on the first night none: SD anchors only.
+  With the dense network's vectors (`--model dense[:PATH]`, changedet.frames.dense_source) the sensor alone.
 * **how it is vetted** (`bootstrap_vet`): the op rules stay (support from >= `min_support` drives, valid
   geometry, minimum length). Of the review rules, two guard an existing map against a bad edit and
   would hold every first map for a person: *continuity* (a new line end that meets no map geometry is
