@@ -10,7 +10,7 @@ lines in every frame, so the plumbing has vectors to carry without a trained che
   pickling for workers; the description each stage reads (decisions, patch defaults, night config);
 * make_source / specs: `dense`, `dense:PATH`, `dense:` (a SpecError), the oracle refusing it;
 * a missing checkpoint fails in one line naming `changedet train --model dense` (make_source, `run`,
-  `bench changes`, `bench bootstrap`) before anything runs; a wrong spec is a usage error (exit 2);
+  `bench changes`, `bench bootstrap`, `demo --bootstrap`) before anything runs; a wrong spec is a usage error (exit 2);
 * `bench changes --vectors dense:PATH` end to end: the result names the vector source;
 * `bench bootstrap --vectors dense:PATH` end to end through the nightly flow: every night's report says the
   vectors were the dense network's.
@@ -166,7 +166,8 @@ def test_specs_and_a_missing_checkpoint(world, tmp_path, capsys):
              (["bench", "changes", "--map", "procedural", "--changes", "1", "--frames", "model",
                "--vectors", f"dense:{missing}"]),
              (["bench", "bootstrap", "--map", "procedural", "--nights", "1", "--out", tmp_path / "boot",
-               "--vectors", f"dense:{missing}"])]
+               "--vectors", f"dense:{missing}"]),
+             (["demo", "--bootstrap", "--out", tmp_path / "boot", "--vectors", f"dense:{missing}"])]
     for args in cases:
         code, out, err = run_cli(args, capsys)
         lines = [ln for ln in err.strip().splitlines() if ln.strip()]

@@ -70,6 +70,16 @@ def sd_layer(truth: ImportResult, seed: int = 0) -> list:
     return map_sd_roads(truth.region.name, truth.lanes, seed)
 
 
+def bootstrap_source(model: str | Path | None):
+    """The frame source a bootstrap run's nights use for `model` (None: PGMapNet's, as the flow picks it), its
+    checkpoints loaded (FrameSourceError in one line when one is missing; the flow finds them cached)."""
+    from changedet.frames.sources import make_source, model_for_run
+
+    source = make_source("model", model_for_run("model", model, bootstrap=True))
+    source.check()
+    return source
+
+
 def score_poses(scenario, every: int) -> list[tuple[float, float, float]]:
     """Every `every`-th true pose of all planned drives (all nights), (x, y, yaw)."""
     out = []
@@ -96,13 +106,11 @@ def run_bootstrap(night_runner: NightRunner, truth: ImportResult, out: str | Pat
     runs' reports), "nights": [row per night: logs, elements, mAP, AP / precision / recall per class, seconds],
     "patches": {status: count}, "versions", "seconds"}. FrameSourceError before anything is written when a
     checkpoint is missing."""
-    from changedet.frames.sources import make_source, model_for_run
     from changedet.patches.lifecycle import list_patches
 
     con = console or Console()
     t_all = time.perf_counter()
-    source = make_source("model", model_for_run("model", model, bootstrap=True))
-    source.check()  # a missing checkpoint fails before any log is simulated (the flow checks it again, cached)
+    source = bootstrap_source(model)  # a missing checkpoint fails before any log is simulated
     out = Path(out)
     remove_outputs(out, ["bootstrap.duckdb", "bootstrap.duckdb.wal", "logs", "logs.gt", "runs"])
     out.mkdir(parents=True, exist_ok=True)
@@ -153,4 +161,4 @@ def run_bootstrap(night_runner: NightRunner, truth: ImportResult, out: str | Pat
             "versions": versions, "seconds": round(time.perf_counter() - t_all, 1), "config": cfg.__dict__}
 
 
-__all__ = ["BootstrapRunConfig", "run_bootstrap", "score_poses", "sd_layer"]
+__all__ = ["BootstrapRunConfig", "bootstrap_source", "run_bootstrap", "score_poses", "sd_layer"]

@@ -34,7 +34,7 @@ from rich.console import Console
 from rich.table import Table
 
 from changedet.bench import metrics
-from changedet.bench.bootstrap import BootstrapRunConfig, run_bootstrap
+from changedet.bench.bootstrap import BootstrapRunConfig, bootstrap_source, run_bootstrap
 from changedet.frames.sources import default_source_kind
 from changedet.paths import project_data_dir, remove_outputs
 from changedet.synth.drives import DriveConfig
@@ -327,6 +327,7 @@ def run_bootstrap_demo(night_runner: NightRunner, out: str | Path | None = None,
     from changedet.synth.osm_world import OSMWorldConfig, build_osm_world
 
     con = console or Console()
+    bootstrap_source(model)  # a missing checkpoint fails before the world is built
     out = Path(out) if out is not None else project_data_dir() / "demo-bootstrap"
     with con.status(f"building the true world from {cfg.source} ({cfg.extent_m:.0f} m square) ..."):
         region, world = build_osm_world(cfg.source, cfg.region, OSMWorldConfig(extent_m=cfg.extent_m))
