@@ -78,3 +78,27 @@ def train_cmd(
         v = meta.get("validation", {})
         typer.echo(f"{out}: {meta['steps']} steps in {meta['training_time_s']:.0f} s; "
                    f"validation mAP {v.get('mAP', 'n/a')} ({v.get('frames', 0)} real-map frames, mixed bias)")
+
+
+@app.command("average")
+def average_cmd(base: Path = typer.Argument(..., help="The checkpoint fine-tuning started from."),
+                tuned: Path = typer.Argument(..., help="The fine-tuned checkpoint (same model config)."),
+                out: Path = typer.Option(..., "--out", help="Where to write the averaged checkpoint."),
+                alpha: float = typer.Option(0.5, "--alpha", help="Weight of the fine-tuned checkpoint: "
+                                            "(1 - alpha) * base + alpha * tuned (WiSE-FT)."),
+                as_json: bool = typer.Option(False, "--json", help="Print the new checkpoint's lineage as JSON.")) -> None:
+    """Interpolate two checkpoints of one network in weight space (models.weight_average)."""
+    from models.weight_average import average_checkpoints
+
+    if not 0.0 <= alpha <= 1.0:
+        usage(f"--alpha must be in [0, 1], got {alpha}")
+    if out.resolve() in (base.resolve(), tuned.resolve()):
+        usage(f"--out {out} would overwrite an input checkpoint")
+    try:
+        meta = average_checkpoints(base, tuned, alpha, out)
+    except ValueError as e:
+        fail(str(e))
+    if as_json:
+        echo_json(meta["weight_average"])
+    else:
+        typer.echo(f"wrote {out}: {1 - alpha:g} x {base} + {alpha:g} x {tuned}")
