@@ -4,7 +4,8 @@ For every model with a checkpoint (and copy-the-prior, which needs none) and eve
 val split's frames (three AV2 logs + the Lanelet2 map, never seen in training; same frames for
 every set, priors seeded per set) are scored with the chamfer-AP evaluator. Also: PACE per-class
 IoU (reliable / erroneous / empty) against the strict Eq. 2 labels of the same frames and against the nightly
-recipe's tolerant training labels (ignore band left out), and model
+recipe's tolerant training labels (ignore band left out), the dense segmentation's per-class IoU
+(sigmoid(seg_logits) > 0.5 against gt_raster, every network with seg_logits: issue 30's measure), and model
 inference frames/s in the same run. Prints markdown tables; --json-out writes everything.
 
 Model names are those of changedet.frames.model_zoo, so the ablations are scored too: the PriorMaskMap
@@ -46,6 +47,26 @@ PACE_NAMES = {RELIABLE: "reliable", ERRONEOUS: "erroneous", EMPTY: "empty"}
 
 
 NIGHTLY = RECIPES["nightly"]  # its training labels: the tolerant IoU below scores every model against them
+
+
+SEG_THRESHOLD = 0.5  # a cell is drawn as a class where sigmoid(seg_logits) > this (and true where gt_raster > it)
+CLASS_NAMES = ("divider", "ped_crossing", "boundary")
+
+
+@torch.no_grad()
+def seg_iou(model, fs, batch_size: int = 8) -> dict[str, float] | None:
+    """Per-class IoU of the dense segmentation, sigmoid(seg_logits) (B, 3, H, W) > SEG_THRESHOLD, against
+    gt_raster > SEG_THRESHOLD over the frames of `fs`; None for a network without seg_logits."""
+    inter, union = torch.zeros(3), torch.zeros(3)
+    for a in range(0, len(fs), batch_size):
+        batch = collate([fs.sample(i) for i in range(a, min(len(fs), a + batch_size))])
+        seg = model(batch).get("seg_logits")
+        if seg is None:
+            return None
+        pred, gt = seg.sigmoid() > SEG_THRESHOLD, batch["gt_raster"] > SEG_THRESHOLD  # (B, 3, H, W)
+        inter += (pred & gt).sum((0, 2, 3)).float()
+        union += (pred | gt).sum((0, 2, 3)).float()
+    return {c: round(float(inter[k] / union[k]), 3) if union[k] > 0 else None for k, c in enumerate(CLASS_NAMES)}
 
 
 @torch.no_grad()
@@ -127,7 +148,8 @@ def main() -> None:
             ap.error(f"--checkpoint {spec!r}: expected LABEL=MODEL:PATH")
         models[label] = load_network(Path(path), expect=canonical_name(model_name))[0]
         labels.add(label)
-    results: dict = {"frames": args.frames, "seed": args.seed, "sets": {}, "pace_iou": {}, "frames_per_s": {}}
+    results: dict = {"frames": args.frames, "seed": args.seed, "sets": {}, "pace_iou": {}, "seg_iou": {},
+                     "frames_per_s": {}}
     val_worlds = split_worlds("val") if any(m is not None and is_pgmapnet(m) for m in models.values()) else []
     for bias in biases:
         sets = {DEFAULT_GRID: build_split("val", args.frames, args.seed, bias)}
@@ -145,6 +167,9 @@ def main() -> None:
             results["sets"][bias][name] = {"row": summary_row(res), "full": res}
             if model is not None:
                 results["frames_per_s"].setdefault(name, []).append(res["frames_per_s"])
+                iou = seg_iou(model, fs)
+                if iou is not None:
+                    results["seg_iou"].setdefault(name, {})[bias] = iou
             has_pace = getattr(model, "pace", None) is not None  # not the baselines, PGMapNet or the dense net
             if (name == "priormaskmap" or name in labels) and has_pace and bias in ("mixed", "rotation", "clean"):
                 results["pace_iou"].setdefault(name, {})[bias] = pace_iou(model, fs)
@@ -157,6 +182,12 @@ def main() -> None:
         for name, r in results["sets"][bias].items():
             row = r["row"]
             print(f"| {name} | {row['divider']} | {row['ped_crossing']} | {row['boundary']} | {row['mAP']} |")
+    if results["seg_iou"]:
+        print(f"\n### Dense segmentation IoU, sigmoid(seg_logits) > {SEG_THRESHOLD} against gt_raster\n")
+        print("| model | bias | " + " | ".join(CLASS_NAMES) + " |\n| --- | --- |" + " --- |" * len(CLASS_NAMES))
+        for name, per_bias in results["seg_iou"].items():
+            for bias, iou in per_bias.items():
+                print(f"| {name} | {bias} | " + " | ".join(str(iou[c]) for c in CLASS_NAMES) + " |")
     if len(biases) > 1:
         print("\n### mAP per bias type\n")
         names = list(models)
