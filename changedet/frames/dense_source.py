@@ -22,15 +22,9 @@ from typing import Any
 
 import numpy as np
 
-from changedet.frames.descriptions import DENSE, missing_checkpoint
+from changedet.frames.descriptions import DENSE
 from changedet.frames.logs import DriveLog, LogError
-from changedet.frames.network import (
-    _MODEL_CACHE,
-    _MODEL_LOCK,
-    FrameSourceError,
-    InferConfig,
-    ModelFrameSource,
-)
+from changedet.frames.network import InferConfig, ModelFrameSource, load_vector_network
 from changedet.frames.outputs import quantize_class_probs
 from models.vectorize import VectorizeConfig, vectorize
 
@@ -53,19 +47,9 @@ def load_dense_checkpoint(path: str | Path):
     (models.train.save_weights through changedet.training / the model zoo).
 
     FrameSourceError when the file is missing or unusable, or holds another network."""
-    path = Path(path)
-    if not path.is_file():
-        raise FrameSourceError(missing_checkpoint(DENSE, path))
-    from changedet.frames.model_zoo import load_network
     from models.dense import DenseNet
 
-    try:
-        model, spec, _ = load_network(path)
-    except ValueError as e:
-        raise FrameSourceError(str(e)) from None
-    if not isinstance(model, DenseNet):
-        raise FrameSourceError(f"{path} holds a {spec.name!r} network, not the dense one; --model dense:PATH needs a "
-                               f"checkpoint of `changedet train --model dense`")
+    model, spec = load_vector_network(path, DENSE, lambda m: isinstance(m, DenseNet), "the dense one")
     model.vectorize_cfg = None  # the source decodes the per-cell outputs itself (DenseSourceConfig)
     return model, spec.name
 
@@ -91,12 +75,7 @@ class DenseFrameSource(ModelFrameSource):
         super().check()
 
     def _dense(self):
-        key = "dense:" + str(self.dense_checkpoint.resolve())
-        with _MODEL_LOCK:
-            if key not in _MODEL_CACHE:
-                _MODEL_CACHE[key] = load_dense_checkpoint(self.dense_checkpoint)
-            model, _ = _MODEL_CACHE[key]
-        return model.to(self.device)
+        return load_dense_checkpoint(self.dense_checkpoint)[0].to(self.device)
 
     def __getstate__(self) -> dict:  # paths only: a worker loads the networks from the files
         return {**super().__getstate__(), "dense_checkpoint": str(self.dense_checkpoint),

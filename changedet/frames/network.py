@@ -41,13 +41,14 @@ from __future__ import annotations
 
 import threading
 import zlib
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Protocol
 
 import numpy as np
 
-from changedet.frames.descriptions import PRIORMASKMAP
+from changedet.frames.descriptions import PRIORMASKMAP, NetworkDescription, missing_checkpoint
 from changedet.frames.fast_infer import BACKENDS, file_sha256, network_for, warn_once
 from changedet.frames.logs import DriveLog, LogError, read_ground_truth
 from changedet.frames.outputs import FrameOutputs, FrameVector, class_probs_from_logits
@@ -184,6 +185,32 @@ def load_checkpoint(path: str | Path):
     return model, cfg
 
 
+def load_vector_network(path: str | Path, d: NetworkDescription, holds: Callable[[Any], bool], kind: str):
+    """(network in eval mode, its ModelSpec) from the checkpoint `path` of the second network `d` of a frame
+    source (PGMapNet, the dense net), loaded once per process and path (the cache PriorMaskMap's loads use).
+
+    FrameSourceError when the file is missing (naming how to train one), unusable, or holds a network for which
+    `holds(model)` is false (`kind` names what it should have been)."""
+    path = Path(path)
+    key = f"{d.spec}:{path.resolve()}"
+    with _MODEL_LOCK:
+        if key in _MODEL_CACHE:
+            return _MODEL_CACHE[key]
+    if not path.is_file():
+        raise FrameSourceError(missing_checkpoint(d, path))
+    from changedet.frames.model_zoo import load_network
+
+    try:
+        model, spec, _ = load_network(path)
+    except ValueError as e:
+        raise FrameSourceError(str(e)) from None
+    if not holds(model):
+        raise FrameSourceError(f"{path} holds a {spec.name!r} network, not {kind}; --model {d.spec}:PATH needs a "
+                               f"checkpoint of `changedet train --model {d.spec}`")
+    with _MODEL_LOCK:
+        return _MODEL_CACHE.setdefault(key, (model, spec))
+
+
 def prior_inputs(prior_vectors: list, cfg: InferConfig = InferConfig(), grid=DEFAULT_GRID) -> dict[str, np.ndarray]:
     """One frame's prior for the network from ego vectors (EgoVector-like: cls, pts (P, 2) metres).
 
@@ -310,4 +337,4 @@ class ModelFrameSource:
 
 
 __all__ = ["DEFAULT_CHECKPOINT", "FRAME_SOURCES", "INFER_BACKENDS", "FrameSource", "FrameSourceError", "InferConfig",
-           "ModelFrameSource", "OracleFrameSource", "load_checkpoint", "log_seed", "prior_inputs", "sensor_coverage"]
+           "ModelFrameSource", "OracleFrameSource", "load_checkpoint", "load_vector_network", "log_seed", "prior_inputs", "sensor_coverage"]

@@ -46,15 +46,9 @@ import numpy as np
 import shapely
 
 import sql as sql_files
-from changedet.frames.descriptions import PGMAPNET, missing_checkpoint, parse_spec
+from changedet.frames.descriptions import PGMAPNET, parse_spec
 from changedet.frames.logs import DriveLog, LogError
-from changedet.frames.network import (
-    _MODEL_CACHE,
-    _MODEL_LOCK,
-    FrameSourceError,
-    InferConfig,
-    ModelFrameSource,
-)
+from changedet.frames.network import FrameSourceError, InferConfig, ModelFrameSource, load_vector_network
 from changedet.synth.pg_inputs import PGInputConfig
 from changedet.synth.sd_anchors import AnchorConfig, anchor_arrays, sd_anchor_elements, window_vectors
 from changedet.synth.sdmap import NO_OFFSET, SDMapConfig, map_sd_roads
@@ -188,18 +182,9 @@ def load_pg_checkpoint(path: str | Path):
     """(PGMapNet in eval mode, its BEVGrid, canonical model name) from a checkpoint (models.train.save_weights).
 
     FrameSourceError when the file is missing or unusable, or holds another network."""
-    path = Path(path)
-    if not path.is_file():
-        raise FrameSourceError(missing_checkpoint(PGMAPNET, path))
-    from changedet.frames.model_zoo import is_pgmapnet, load_network, network_grid
+    from changedet.frames.model_zoo import is_pgmapnet, network_grid
 
-    try:
-        model, spec, _ = load_network(path)
-    except ValueError as e:
-        raise FrameSourceError(str(e)) from None
-    if not is_pgmapnet(model):
-        raise FrameSourceError(f"{path} holds a {spec.name!r} network, not PGMapNet; --model pgmapnet:PATH needs a "
-                               f"checkpoint of `changedet train --model pgmapnet`")
+    model, spec = load_vector_network(path, PGMAPNET, is_pgmapnet, "PGMapNet")
     return model, network_grid(model), spec.name
 
 
@@ -237,11 +222,7 @@ class PGFrameSource(ModelFrameSource):
         super().check()
 
     def _pg(self):
-        key = "pgmapnet:" + str(self.pg_checkpoint.resolve())
-        with _MODEL_LOCK:
-            if key not in _MODEL_CACHE:
-                _MODEL_CACHE[key] = load_pg_checkpoint(self.pg_checkpoint)
-            model, grid, name = _MODEL_CACHE[key]
+        model, grid, name = load_pg_checkpoint(self.pg_checkpoint)
         if (grid.rows, grid.cols, grid.res) != (DEFAULT_GRID.rows, DEFAULT_GRID.cols, DEFAULT_GRID.res):
             raise FrameSourceError(
                 f"PGMapNet checkpoint {self.pg_checkpoint} ({name}) reads {2 * grid.x_max:g} m x {2 * grid.y_max:g} m "
