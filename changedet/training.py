@@ -136,7 +136,8 @@ def run_training(config: str = "tiny", variant: str = "priormaskmap", out: Path 
                  do_validate: bool = True, progress: bool = True, range_name: str = "60x30",
                  model_cfg: AnyConfig | None = None, pg_cfg: PGInputConfig = PGInputConfig(),
                  init: Path | str | None = None, stage: str = "full",
-                 pace_labels: tuple[int, int, float] | None = None, device: str = "cpu") -> dict:
+                 pace_labels: tuple[int, int, float] | None = None, device: str = "cpu",
+                 paint_context: bool = False) -> dict:
     """Train (resuming if a resume file exists), save weights, validate, write the JSON; returns it.
 
     variant: a model name (changedet.frames.model_zoo, ablations included); range_name: PGMapNet's range;
@@ -144,7 +145,8 @@ def run_training(config: str = "tiny", variant: str = "priormaskmap", out: Path 
     of the same model to start from (fine-tuning: its weights, a fresh optimizer and schedule; the
     JSON records it and the total steps); stage: "full" or "pace" (encoder + PACE alone, PACE_STAGE_BATCH);
     pace_labels: (tolerance cells, ignore cells, erroneous weight) of the PACE loss, set on the network's
-    config (a recipe's); device: "cpu" or "cuda" (mixed precision), for a run that makes its own TrainConfig."""
+    config (a recipe's); device: "cpu" or "cuda" (mixed precision), for a run that makes its own TrainConfig;
+    paint_context: give an --init checkpoint without it PACE's paint-context input (`widen_paint_context`)."""
     if stage not in STAGES:
         raise ValueError(f"unknown stage {stage!r}; expected one of {', '.join(STAGES)}")
     torch.set_num_threads(run.threads)
@@ -162,6 +164,9 @@ def run_training(config: str = "tiny", variant: str = "priormaskmap", out: Path 
         model, init_meta = build_network(spec), None
     else:  # fine-tuning: the checkpoint's network, config included (older checkpoints keep their options)
         model, spec, init_meta = _load_init(spec.name, Path(init))
+        if paint_context:
+            model, spec = widen_paint_context(model, spec)
+            init_meta["widened"] = "pace_paint_context"
         model_cfg = spec.cfg
         model.train()
     pg = is_pgmapnet(model)
@@ -216,6 +221,22 @@ def run_training(config: str = "tiny", variant: str = "priormaskmap", out: Path 
         save_weights(model, out, meta)
     paths["json"].write_text(json.dumps(meta, indent=2))
     return meta
+
+
+def widen_paint_context(model: torch.nn.Module, spec):
+    """A PriorMaskMap without PACE's paint-context input -> the same network with it (`models.pace.paint_context`),
+    the new input weights zero (`models.train.load_widened`): identical outputs until fine-tuning uses them."""
+    from models.priormaskmap import build_model
+    from models.train import load_widened
+
+    cfg = spec.cfg
+    if not isinstance(cfg, ModelConfig) or cfg.variant != "priormaskmap":
+        raise ValueError(f"--paint-context widens PriorMaskMap's PACE; {spec.name} has none")
+    if cfg.pace_paint_context:
+        return model, spec
+    wide = build_model(dataclasses.replace(cfg, pace_paint_context=True))
+    load_widened(wide, model.state_dict())
+    return wide, dataclasses.replace(spec, cfg=wide.cfg)
 
 
 def _load_init(name: str, init: Path) -> tuple[torch.nn.Module, object, dict]:

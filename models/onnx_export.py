@@ -65,7 +65,7 @@ class DenseStage(nn.Module):
         raster = raster.to(sensor.dtype)
         f_bev, stem = net.encoder(sensor)  # (B, C, h, w), (B, C_stem, H, W)
         small = net._small(raster)  # (B, 3, h, w)
-        pace_logits = net.pace(f_bev, stem, raster)  # (B, 3, H, W)
+        pace_logits = net.pace(f_bev, stem, raster, sensor)  # (B, 3, H, W)
         probs = pace_logits.softmax(dim=1)
         keep = cmask_cells(probs, cfg.tau_occ)  # (B, H, W)
         f_enh = net.scp(f_bev, probs, small) if net.scp is not None else f_bev

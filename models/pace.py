@@ -18,6 +18,7 @@ come from the (mixed raster, GT) pair, so mixed-in GT patches are "reliable" whe
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import torch
 import torch.nn.functional as F
@@ -72,6 +73,47 @@ PAINT_CLASSES = (0, 1)  # divider, ped_crossing: what the lidar sees as paint (a
 KERB_CLASS = 2
 
 
+@dataclass(frozen=True)
+class PaintContext:
+    """How PACE measures whether a frame shows paint at all (issue 28), from its own two inputs.
+
+    The sensor channels are those of `changedet.sensor.channels` (a test checks they agree); intensity is
+    normalised so that the frame's road reads `IntensityNorm.road_reference` (0.065)."""
+
+    intensity_ch: int = 0
+    height_ch: int = 1
+    density_ch: int = 2
+    ground_band_m: float = 0.3  # |height above ground| below this: a ground cell (= IntensityNorm.ground_band_m)
+    bright_level: float = 0.13  # a ground cell this bright is paint: twice the normalised road level
+    near_cells: int = 1  # a prior line cell counts as shown when a bright cell lies this close (prior offsets)
+    asphalt_cells: int = 3  # ... and a ground cell this far from every prior line is asphalt (0.9 m)
+
+
+PAINT_CONTEXT = PaintContext()
+PAINT_CONTEXT_CHANNELS = 2  # shown share on the prior's painted lines, bright share on the asphalt
+
+
+def paint_context(sensor: torch.Tensor, raster: torch.Tensor, pc: PaintContext = PAINT_CONTEXT) -> torch.Tensor:
+    """Does the frame show paint? sensor (B, C_s, H, W), prior raster M_R (B, 3, H, W) -> (B, 2) in [0, 1]:
+    the share of the prior's observed painted-line cells (divider, crossing) with a bright ground cell within
+    `near_cells`, and the share of asphalt cells that read as bright (the frame's speckle).
+
+    A frame whose lidar shows paint puts most of its correct lines well above its speckle (synthetic frames
+    with paint 0.54-0.84 against 0.17-0.29; no paint 0.04-0.22; the real sweeps: adcf7d18 0.62, 7fab2350
+    0.10-0.14). PACE reads both, so that a line without paint counts as a deletion only where the frame's
+    other lines show theirs (the label rule of `paint_blind_labels`)."""
+    ground = (sensor[:, pc.density_ch] > 0) & (sensor[:, pc.height_ch].abs() < pc.ground_band_m)  # (B, H, W)
+    bright = (ground & (sensor[:, pc.intensity_ch] > pc.bright_level)).float()[:, None]  # (B, 1, H, W)
+    lines = (raster > OCC_THRESHOLD).float()  # (B, 3, H, W)
+    painted = lines[:, list(PAINT_CLASSES)].amax(dim=1) > 0  # (B, H, W)
+    seen = _near(ground, pc.near_cells) & painted  # prior paint cells where the ground was seen
+    shown = _near(bright[:, 0] > 0, pc.near_cells) & seen
+    asphalt = ground & ~_near(lines.amax(dim=1) > 0, pc.asphalt_cells)  # (B, H, W)
+    on = shown.flatten(1).sum(1) / seen.flatten(1).sum(1).clamp(min=1)  # (B,)
+    off = (bright[:, 0] > 0).logical_and(asphalt).flatten(1).sum(1) / asphalt.flatten(1).sum(1).clamp(min=1)
+    return torch.stack([on, off], dim=1).to(sensor.dtype)  # (B, 2)
+
+
 def paint_blind_labels(labels: torch.Tensor, gt_raster: torch.Tensor, prior_raster: torch.Tensor,
                        paint_seen: torch.Tensor, band_cells: int) -> torch.Tensor:
     """The label rule for frames whose lidar shows no paint at all (issue 28).
@@ -122,21 +164,32 @@ class PACE(nn.Module):
         super().__init__()
         c, g, k = cfg.embed_dim, cfg.norm_groups, cfg.num_classes
         self.stride = cfg.bev_stride
-        self.inp = conv_gn_relu(c + k, c, g)
+        # the frame's paint context (two scalars, broadcast) joins the raster as the last input channels
+        self.paint = PAINT_CONTEXT_CHANNELS if cfg.pace_paint_context else 0
+        self.inp = conv_gn_relu(c + k + self.paint, c, g)
         self.downs = nn.ModuleList([conv_gn_relu(c, c, g, stride=2) for _ in range(cfg.pace_levels)])
         self.ups = nn.ModuleList([conv_gn_relu(2 * c, c, g) for _ in range(cfg.pace_levels)])
         hc = cfg.pace_head_channels
         self.head_in = nn.Conv2d(c, hc, 1)
         self.head = nn.Sequential(  # full resolution: 1x1 mixing, then a 3x3 to the logits (CPU budget)
-            nn.Conv2d(hc + cfg.stem_channels + k, hc, 1, bias=False),
+            nn.Conv2d(hc + cfg.stem_channels + k + self.paint, hc, 1, bias=False),
             nn.GroupNorm(math.gcd(g, hc), hc),
             nn.ReLU(inplace=True),
             nn.Conv2d(hc, 3, 3, padding=1),
         )
 
-    def forward(self, f_bev: torch.Tensor, stem: torch.Tensor, raster: torch.Tensor) -> torch.Tensor:
-        """f_bev (B, C, h, w), stem (B, C_stem, H, W), raster M_R (B, 3, H, W) -> logits (B, 3, H, W)."""
+    def forward(self, f_bev: torch.Tensor, stem: torch.Tensor, raster: torch.Tensor,
+                sensor: torch.Tensor | None = None) -> torch.Tensor:
+        """f_bev (B, C, h, w), stem (B, C_stem, H, W), raster M_R (B, 3, H, W), sensor (B, C_s, H, W) (read
+        only with cfg.pace_paint_context: `paint_context`) -> logits (B, 3, H, W)."""
         r_small = F.max_pool2d(raster, self.stride) if self.stride > 1 else raster  # (B, 3, h, w)
+        r_full = raster
+        if self.paint:
+            if sensor is None:
+                raise ValueError("PACE with pace_paint_context needs the sensor frame")
+            ctx = paint_context(sensor, raster)[:, :, None, None]  # (B, 2, 1, 1)
+            r_small = torch.cat([r_small, ctx.expand(-1, -1, *r_small.shape[-2:])], dim=1)  # (B, 5, h, w)
+            r_full = torch.cat([raster, ctx.expand(-1, -1, *raster.shape[-2:])], dim=1)  # (B, 5, H, W)
         x = self.inp(torch.cat([f_bev, r_small], dim=1))  # (B, C, h, w)
         skips = []
         for down in self.downs:
@@ -147,4 +200,4 @@ class PACE(nn.Module):
             x = F.interpolate(x, size=skip.shape[-2:], mode="bilinear", align_corners=False)
             x = up(torch.cat([x, skip], dim=1))
         x = F.interpolate(self.head_in(x), size=raster.shape[-2:], mode="bilinear", align_corners=False)
-        return self.head(torch.cat([x, stem, raster], dim=1))  # (B, 3, H, W)
+        return self.head(torch.cat([x, stem, r_full], dim=1))  # (B, 3, H, W)

@@ -158,7 +158,7 @@ class PriorMaskMap(nn.Module):
                     raster = mix_prior_raster(raster, batch["gt_raster"].to(raster.dtype), cfg.mix_patch, cfg.mix_alpha)
                 out["prior_raster_used"] = raster
                 small = self._small(raster)
-                pace_logits = self.pace(f_bev, stem, raster)  # (B, 3, H, W)
+                pace_logits = self.pace(f_bev, stem, raster, sensor)  # (B, 3, H, W)
                 probs = pace_logits.softmax(dim=1)
                 keep = cmask_cells(probs.detach(), cfg.tau_occ)  # (B, H, W) Eq. 5-6
                 raster_tokens = self.dpqg.raster_tokens(raster, keep)
@@ -226,7 +226,7 @@ class PACEStage(nn.Module):
         raster = batch["prior_raster"].to(sensor.dtype)  # (B, 3, H, W)
         if self.training and cfg.mix_alpha > 0 and batch.get("gt_raster") is not None:
             raster = mix_prior_raster(raster, batch["gt_raster"].to(raster.dtype), cfg.mix_patch, cfg.mix_alpha)
-        return {"pace_logits": self.pace(f_bev, stem, raster), "prior_raster_used": raster}
+        return {"pace_logits": self.pace(f_bev, stem, raster, sensor), "prior_raster_used": raster}
 
 
 def build_model(cfg: ModelConfig) -> PriorMaskMap:

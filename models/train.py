@@ -159,6 +159,32 @@ def load_weights(path: Path | str, map_location: str = "cpu") -> tuple[dict, Mod
     return ck["model"], model_config_from_dict(ck["model_config"]), meta
 
 
+def load_widened(model: nn.Module, state: dict) -> list[str]:
+    """Load `state` into `model` whose layers may read more input channels than the checkpoint's (a new input
+    appended last, e.g. PACE's paint context): matching tensors are copied; a weight that differs only in its
+    input-channel dim (dim 1) gets the checkpoint's slice and zeros for the new channels, so the network's
+    outputs are unchanged until fine-tuning learns to use them. Returns the widened names; ValueError for
+    any other mismatch, a missing or an unexpected tensor."""
+    own = model.state_dict()
+    if set(own) != set(state):
+        raise ValueError(f"checkpoint does not fit the network: missing {sorted(set(own) - set(state))[:4]}, "
+                         f"unexpected {sorted(set(state) - set(own))[:4]}")
+    grown, new = [], {}
+    for k, w in own.items():
+        old = state[k]
+        if old.shape == w.shape:
+            new[k] = old
+        elif (old.dim() == w.dim() >= 2 and old.shape[0] == w.shape[0] and old.shape[2:] == w.shape[2:]
+              and old.shape[1] < w.shape[1]):
+            t = torch.zeros_like(w)
+            t[:, : old.shape[1]] = old
+            new[k], _ = t, grown.append(k)
+        else:
+            raise ValueError(f"{k}: checkpoint {tuple(old.shape)} cannot widen to {tuple(w.shape)}")
+    model.load_state_dict(new)
+    return grown
+
+
 def plot_losses(csv_path: Path, png_path: Path) -> None:
     """Loss curve (total, and its EMA) from the CSV, log scale."""
     import matplotlib

@@ -86,12 +86,15 @@ def test_pace_shapes(batch):
     enc, pace = BEVEncoder(cfg), PACE(cfg)
     f, stem = enc(batch["sensor"])
     assert f.shape == (B, 64, 50, 25) and stem.shape == (B, cfg.stem_channels, 200, 100)
-    assert pace(f, stem, batch["prior_raster"]).shape == (B, 3, 200, 100)
+    assert pace(f, stem, batch["prior_raster"], batch["sensor"]).shape == (B, 3, 200, 100)
+    with pytest.raises(ValueError, match="needs the sensor frame"):  # the paint context reads the frame
+        pace(f, stem, batch["prior_raster"])
+    assert PACE(replace(cfg, pace_paint_context=False))(f, stem, batch["prior_raster"]).shape == (B, 3, 200, 100)
     for stride in (1, 2):  # other feature resolutions build too
         c2 = replace(cfg, bev_stride=stride, embed_dim=32, encoder_blocks=1)
         f2, s2 = BEVEncoder(c2)(batch["sensor"][:1])
         assert f2.shape == (1, 32, 200 // stride, 100 // stride)
-        assert PACE(c2)(f2, s2, batch["prior_raster"][:1]).shape == (1, 3, 200, 100)
+        assert PACE(c2)(f2, s2, batch["prior_raster"][:1], batch["sensor"][:1]).shape == (1, 3, 200, 100)
 
 
 # --------------------------------------------------------------------------- DPQG

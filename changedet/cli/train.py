@@ -40,6 +40,8 @@ def train_cmd(
     device: str = typer.Option("cpu", "--device", help="cpu, or cuda when a GPU is lent (bfloat16 mixed precision)."),
     recipe: str = typer.Option("paper", "--recipe", help="paper: Syn-D-Maps bias on every prior, strict Eq. 2 labels; "
                                "nightly: mostly correct priors with local changes, more towns, tolerant PACE labels."),
+    paint_context: bool = typer.Option(False, "--paint-context", help="With --init: give a PriorMaskMap checkpoint "
+                                       "without it PACE's paint-context input (new weights zero; issue 28)."),
     as_json: bool = typer.Option(False, "--json"),
 ) -> None:
     """Train a model on the geography-split train set (resumes an interrupted run of the same --out)."""
@@ -69,7 +71,8 @@ def train_cmd(
         meta = finish(out, run) if finish_only else run_training(config, model, out, steps, minutes, run,
                                                                  data_cfg=data_cfg, do_validate=not no_validate,
                                                                  range_name=range_name, init=init, stage=stage,
-                                                                 pace_labels=labels, device=device, pg_cfg=rec.pg)
+                                                                 pace_labels=labels, device=device, pg_cfg=rec.pg,
+                                                                 paint_context=paint_context)
     except ValueError as e:
         fail(str(e))
     if as_json:
