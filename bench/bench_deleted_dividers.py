@@ -45,18 +45,21 @@ def _truth(run: Path) -> tuple[set[str], shapely.Geometry]:
 
 
 def divider_cells(run: Path, cfg: Config = Config()) -> dict[str, np.ndarray]:
-    """{"deleted": (N, 2), "kept": (M, 2)} pooled (mean P(erroneous), mean P(reliable)) at divider points."""
+    """{"deleted": (N, 3), "kept": (M, 3)} pooled (mean P(erroneous), mean P(reliable), mean P(divider)) at
+    divider points; P(divider) is the "what is there" layer (sum_div / class_traversals; NaN where no
+    traversal gave class probabilities)."""
     removed, true = _truth(run)
     store = MapStore.open(run / "bench.duckdb", read_only=True)
     try:
         region = store.regions()[0].name
         rows = store.con.execute(
-            "SELECT tile_id, cell, sum_err / (sum_rel + sum_err + sum_empty), sum_rel / (sum_rel + sum_err + sum_empty) "
+            "SELECT tile_id, cell, sum_err / (sum_rel + sum_err + sum_empty), sum_rel / (sum_rel + sum_err + sum_empty), "
+            "CASE WHEN class_traversals > 0 THEN sum_div / class_traversals END "
             "FROM cell_evidence WHERE region = ? AND traversals >= ?", [region, cfg.min_traversals]).fetchall()
         prior = store.elements(region, version=1, classes=[DIVIDER])
     finally:
         store.close()
-    cells = {(int(t), int(c)): (e, r) for t, c, e, r in rows}
+    cells = {(int(t), int(c)): (e, r, np.nan if d is None else d) for t, c, e, r, d in rows}
     out: dict[str, list] = {"deleted": [], "kept": []}
     for el in prior:
         n = max(2, int(el.geom.length / cfg.spacing_m))
@@ -67,22 +70,27 @@ def divider_cells(run: Path, cfg: Config = Config()) -> dict[str, np.ndarray]:
             v = cells.get((int(t), int(c)))
             if v is not None:
                 out["deleted" if (el.id in removed and far) else "kept"].append(v)
-    return {k: np.asarray(v, dtype=np.float64).reshape(-1, 2) for k, v in out.items()}
+    return {k: np.asarray(v, dtype=np.float64).reshape(-1, 3) for k, v in out.items()}
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("runs", nargs="+", type=Path, help="folders kept by `changedet bench changes --keep`")
     args = ap.parse_args()
-    print("| run | divider points | cells | P(err) q50 / q90 | P(rel) q50 | P(err) >= 2 P(rel) |\n"
-          "| --- | --- | ---: | --- | --- | ---: |")
+    print("| run | divider points | cells | P(err) q50 / q90 | P(rel) q50 | P(err) >= 2 P(rel) | P(divider) q10 / q50 / q90 |\n"
+          "| --- | --- | ---: | --- | --- | ---: | --- |")
     for run in args.runs:
         for kind, v in divider_cells(run).items():
             if len(v) == 0:
-                print(f"| {run.name} | {kind} | 0 | - | - | - |")
+                print(f"| {run.name} | {kind} | 0 | - | - | - | - |")
                 continue
             print(f"| {run.name} | {kind} | {len(v)} | {np.median(v[:, 0]):.2f} / {np.quantile(v[:, 0], 0.9):.2f} | "
-                  f"{np.median(v[:, 1]):.2f} | {np.mean(v[:, 0] >= 2 * v[:, 1]):.2f} |")
+                  f"{np.median(v[:, 1]):.2f} | {np.mean(v[:, 0] >= 2 * v[:, 1]):.2f} | {_quantiles(v[:, 2])} |")
+
+
+def _quantiles(x: np.ndarray) -> str:
+    x = x[np.isfinite(x)]
+    return " / ".join(f"{q:.2f}" for q in np.quantile(x, (0.1, 0.5, 0.9))) if len(x) else "-"
 
 
 if __name__ == "__main__":

@@ -16,7 +16,7 @@ import sys
 import torch
 
 from changedet.bench.model import BenchConfig, score_set, summary_row
-from changedet.frames.model_zoo import is_pgmapnet, load_network, network_grid
+from changedet.frames.model_zoo import load_network, network_grid, reads_sd_inputs
 from changedet.synth.dataset import build_split
 from changedet.synth.pg_inputs import MEMORY_MODES, PGInputConfig, build_pg_split
 from changedet.training import RunConfig
@@ -27,7 +27,7 @@ def main(out_path: str, checkpoints: list[str]) -> dict:
     run, out = RunConfig(), {}
     for ck in checkpoints:
         model, spec, _ = load_network(ck)
-        for mode in MEMORY_MODES if is_pgmapnet(model) else (None,):
+        for mode in MEMORY_MODES if reads_sd_inputs(model) else (None,):
             if mode is None:
                 val = build_split("val", run.val_frames, run.val_seed, "mixed")
             else:

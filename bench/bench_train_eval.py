@@ -36,7 +36,13 @@ from pathlib import Path
 import torch
 
 from changedet.bench.model import WEIGHTS_DIR, BenchConfig, score_set, summary_row
-from changedet.frames.model_zoo import PMM_ABLATIONS, canonical_name, is_pgmapnet, load_network, network_grid
+from changedet.frames.model_zoo import (
+    PMM_ABLATIONS,
+    canonical_name,
+    load_network,
+    network_grid,
+    reads_sd_inputs,
+)
 from changedet.synth.dataset import EVAL_BIASES, build_split, collate
 from changedet.synth.pg_inputs import split_worlds, with_pg_inputs
 from changedet.training import RECIPES, RunConfig
@@ -150,7 +156,7 @@ def main() -> None:
         labels.add(label)
     results: dict = {"frames": args.frames, "seed": args.seed, "sets": {}, "pace_iou": {}, "seg_iou": {},
                      "frames_per_s": {}}
-    val_worlds = split_worlds("val") if any(m is not None and is_pgmapnet(m) for m in models.values()) else []
+    val_worlds = split_worlds("val") if any(m is not None and reads_sd_inputs(m) for m in models.values()) else []
     for bias in biases:
         sets = {DEFAULT_GRID: build_split("val", args.frames, args.seed, bias)}
         results["sets"][bias] = {}
@@ -161,7 +167,7 @@ def main() -> None:
             if grid not in sets:
                 sets[grid] = build_split("val", args.frames, args.seed, bias, grid=grid)
             fs = sets[grid]
-            if model is not None and is_pgmapnet(model):
+            if model is not None and reads_sd_inputs(model):
                 fs = with_pg_inputs(fs, val_worlds, training=False)
             res = score_set(model, fs, BenchConfig())
             results["sets"][bias][name] = {"row": summary_row(res), "full": res}

@@ -29,11 +29,11 @@ from changedet.bench.model import BenchConfig, score_set, summary_row
 from changedet.frames.model_zoo import (
     AnyConfig,
     build_network,
-    is_pgmapnet,
     load_network,
     loss_function,
     network_grid,
     parse_model,
+    reads_sd_inputs,
     spec_of,
 )
 from changedet.paths import project_data_dir
@@ -123,7 +123,7 @@ def validate(out: Path, run: RunConfig = RunConfig(), data_cfg: DatasetConfig = 
              bias: str = "mixed", pg_cfg: PGInputConfig = PGInputConfig()) -> dict:
     """Score the checkpoint `out` on the real-map validation set."""
     model, _, _ = load_network(out)
-    if is_pgmapnet(model):
+    if reads_sd_inputs(model):
         val = build_pg_split("val", run.val_frames, run.val_seed, bias, False, network_grid(model), data_cfg, pg_cfg)
     else:
         val = build_split("val", run.val_frames, run.val_seed, bias, data_cfg)
@@ -169,7 +169,7 @@ def run_training(config: str = "tiny", variant: str = "priormaskmap", out: Path 
             init_meta["widened"] = "pace_paint_context"
         model_cfg = spec.cfg
         model.train()
-    pg = is_pgmapnet(model)
+    pg = reads_sd_inputs(model)
     if pace_labels is not None and isinstance(model_cfg, ModelConfig):  # PACE's labels: PriorMaskMap's family
         model.cfg = model_cfg = dataclasses.replace(model.cfg, pace_tolerance_cells=pace_labels[0],
                                                     pace_ignore_cells=pace_labels[1], pace_err_weight=pace_labels[2])

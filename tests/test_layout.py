@@ -105,3 +105,14 @@ def test_the_cli_imports_cleanly_in_a_fresh_interpreter():
                          cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert res.returncode == 0, res.stderr
     assert int(res.stdout.strip()) >= 10
+
+
+def test_no_stage_asks_which_network_it_was_handed():
+    """Issue 30, item 4: the stages read a network's description (changedet.frames.model_zoo.FAMILIES,
+    changedet.frames.descriptions.NETWORKS), they do not test its class; only the zoo maps classes to families."""
+    import re
+
+    ask = re.compile(r"isinstance\([^)]*\b(PGMapNet|DenseNet|PGMapNetConfig|DenseConfig)\b|\bis_pgmapnet\(")
+    bad = [f"{p.relative_to(ROOT)}:{i}" for pkg in ("changedet", "bench") for p in (ROOT / pkg).rglob("*.py")
+           if p.name != "model_zoo.py" for i, line in enumerate(p.read_text().splitlines(), 1) if ask.search(line)]
+    assert not bad, bad

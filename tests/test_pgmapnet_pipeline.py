@@ -16,7 +16,12 @@ torch.set_num_threads(1)
 
 from changedet.frames import model_zoo as Z
 from changedet.synth.dataset import FrameSet, cached_frames, collate, load_world
-from changedet.synth.pg_inputs import PGInputConfig, simulated_memory, simulated_memory_vectors, with_pg_inputs
+from changedet.synth.pg_inputs import (
+    PGInputConfig,
+    simulated_memory,
+    simulated_memory_vectors,
+    with_pg_inputs,
+)
 from models.bev import DEFAULT_GRID
 from models.pgmapnet_config import tiny as pg_tiny
 from models.train import TrainConfig
@@ -180,7 +185,7 @@ def test_train_pgmapnet_then_bench_loads_it(home, data_dir):  # validates on the
     with pytest.raises(ValueError, match="not 'pgmapnet-nosd'"):
         bench_model("procedural:1", "pgmapnet-nosd", out, frames=3)
     model, spec, _ = Z.load_network(out, expect="pgmapnet")
-    assert spec.cfg == PG_SMALL and Z.is_pgmapnet(model)
+    assert spec.cfg == PG_SMALL and Z.reads_sd_inputs(model)
 
 
 def test_train_priormaskmap_ablation_records_it(home, data_dir):  # validates on the real maps

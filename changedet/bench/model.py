@@ -24,10 +24,10 @@ import torch
 from changedet.frames.model_zoo import (
     BASE_MODELS,
     canonical_name,
-    is_pgmapnet,
     load_network,
     network_eval_config,
     network_grid,
+    reads_sd_inputs,
 )
 from changedet.paths import ROOT
 from changedet.synth.dataset import EVAL_BIASES, DatasetConfig, FrameSet, cached_frames, collate, load_world
@@ -62,7 +62,7 @@ def load_model(checkpoint: Path | str, expect_variant: str | None = None) -> tor
 @torch.no_grad()
 def predict(model: torch.nn.Module, fs: FrameSet, cfg: BenchConfig = BenchConfig()) -> tuple[list, float]:
     """-> (per frame a list of (cls, (P, 2) ego metres, score), frames per second of the forward pass)."""
-    if is_pgmapnet(model) and not isinstance(fs, PGFrameSet):
+    if reads_sd_inputs(model) and not isinstance(fs, PGFrameSet):
         raise ValueError("a PGMapNet model needs frames with SD and memory rasters (changedet.synth.pg_inputs)")
     grid = network_grid(model)
     if fs.grid != grid:
@@ -128,12 +128,12 @@ def bench_model(map_source: str, model: str | None = None, checkpoint: str | Pat
     grid = network_grid(net) if net is not None else DEFAULT_GRID
     base = cached_frames(map_source, frames, seed, data_cfg, world, grid=grid)
     fs = FrameSet(base, bias, seed, data_cfg, grid)
-    if net is not None and is_pgmapnet(net):
+    if net is not None and reads_sd_inputs(net):
         fs = with_pg_inputs(fs, [world], training=False, pg=pg_cfg)
     res = score_set(net, fs, cfg)
     res.update({"map": str(map_source), "model": model, "seed": seed,
                 "checkpoint": str(ckpt) if net is not None else None})
-    if net is not None and is_pgmapnet(net):
+    if net is not None and reads_sd_inputs(net):
         res["range"] = net.cfg.range_name
     return res
 

@@ -25,10 +25,10 @@ import matplotlib.pyplot as plt
 import numpy as np
 import torch
 
-from changedet.frames.model_zoo import is_pgmapnet, load_network
+from changedet.frames.model_zoo import has_pace, load_network
+from changedet.sensor.synthetic import CH_INTENSITY
 from changedet.synth.dataset import EVAL_BIASES, DatasetConfig, FrameSet, build_split, collate
 from changedet.synth.pictures import CLASS_COLOURS
-from changedet.sensor.synthetic import CH_INTENSITY
 from models.bev import DEFAULT_GRID, BEVGrid
 from models.pace import ERRONEOUS
 from models.priormaskmap import postprocess
@@ -120,7 +120,7 @@ def save_val_pictures(checkpoint: Path | str, out_dir: Path | str, cfg: ValPictu
     if cfg.bias not in EVAL_BIASES:
         raise ValueError(f"unknown bias {cfg.bias!r}; expected one of {', '.join(EVAL_BIASES)}")
     model, spec, _ = load_network(checkpoint)
-    if is_pgmapnet(model) or spec.cfg.variant != "priormaskmap":
+    if not has_pace(model):
         raise ValueError(f"{checkpoint}: holds {spec.name!r}, which has no PACE output to draw (need priormaskmap "
                          f"or one of its ablations)")
     if fs is None:

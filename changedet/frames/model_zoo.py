@@ -134,38 +134,69 @@ def name_of(cfg: AnyConfig) -> str:
 
 
 def spec_of(cfg: AnyConfig) -> ModelSpec:
-    family = PG_BASE if isinstance(cfg, PGMapNetConfig) else DENSE_BASE if isinstance(cfg, DenseConfig) else "priormaskmap"
-    return ModelSpec(name_of(cfg), family, cfg)
+    return ModelSpec(name_of(cfg), family_of(cfg).name, cfg)
+
+
+@dataclass(frozen=True)
+class Family:
+    """What training, the benchmarks and the frame sources need to know about one family of networks: they
+    read this instead of asking which network it is (issue 30, item 4). A new network is its model file
+    and one entry of FAMILIES (plus a frame source and its `changedet.frames.descriptions` entry if the
+    nightly flow is to run it)."""
+
+    name: str  # the family's base model name (ModelSpec.family, checkpoint meta["family"])
+    config_cls: type  # its config dataclass
+    network_cls: type  # its nn.Module
+    build: Callable[[AnyConfig], Network]
+    losses: Callable[[dict, dict, AnyConfig], dict] | None  # (out, batch, cfg) -> losses; None: models.train's
+    sd_inputs: bool  # reads the SD raster, the map memory and the anchors (changedet.synth.pg_inputs frames)
+    own_grid: bool  # its config carries its BEV grid and evaluation thresholds (cfg.grid(), cfg.eval_config())
+
+
+FAMILIES: dict[str, Family] = {f.name: f for f in (
+    Family("priormaskmap", ModelConfig, PriorMaskMap, build_model, None, sd_inputs=False, own_grid=False),
+    Family(PG_BASE, PGMapNetConfig, PGMapNet, build_pgmapnet, compute_pgmapnet_losses, sd_inputs=True, own_grid=True),
+    Family(DENSE_BASE, DenseConfig, DenseNet, build_dense, dense_losses, sd_inputs=False, own_grid=False),
+)}
+
+
+def family_of(net_or_cfg: nn.Module | AnyConfig) -> Family:
+    """The Family of a network or of a config (ValueError for anything else)."""
+    for f in FAMILIES.values():
+        if isinstance(net_or_cfg, (f.network_cls, f.config_cls)):
+            return f
+    raise ValueError(f"no network family for {type(net_or_cfg).__name__}")
 
 
 def build_network(spec: ModelSpec | AnyConfig) -> Network:
     cfg = spec.cfg if isinstance(spec, ModelSpec) else spec
-    if isinstance(cfg, DenseConfig):
-        return build_dense(cfg)
-    return build_pgmapnet(cfg) if isinstance(cfg, PGMapNetConfig) else build_model(cfg)
+    return family_of(cfg).build(cfg)
 
 
-def is_pgmapnet(model: nn.Module) -> bool:
-    return isinstance(model, PGMapNet)
+def reads_sd_inputs(model: nn.Module) -> bool:
+    """Does the network read the SD raster, memory and anchors (its frames need changedet.synth.pg_inputs)?"""
+    return family_of(model).sd_inputs
+
+
+def has_pace(model: nn.Module) -> bool:
+    """Does the network give PACE outputs (PriorMaskMap and its ablations; not the baselines, PGMapNet, dense)?"""
+    return getattr(model, "pace", None) is not None
 
 
 def network_grid(model: nn.Module) -> BEVGrid:
     """The BEV grid the network's inputs and outputs live on."""
-    return model.cfg.grid() if is_pgmapnet(model) else DEFAULT_GRID
+    return model.cfg.grid() if family_of(model).own_grid else DEFAULT_GRID
 
 
 def network_eval_config(model: nn.Module) -> EvalConfig:
     """Chamfer thresholds of the network's range (60x30: 0.5 / 1.0 / 1.5 m; 100x50: 1.0 / 1.5 / 2.0 m)."""
-    return model.cfg.eval_config() if is_pgmapnet(model) else EvalConfig()
+    return model.cfg.eval_config() if family_of(model).own_grid else EvalConfig()
 
 
 def loss_function(model: nn.Module) -> Callable[[dict, dict], dict] | None:
     """The training loss of the network (None: models.train's default, PriorMaskMap's compute_losses)."""
-    if is_pgmapnet(model):
-        return lambda out, batch: compute_pgmapnet_losses(out, batch, model.cfg)
-    if isinstance(model, DenseNet):
-        return lambda out, batch: dense_losses(out, batch, model.cfg)
-    return None
+    losses = family_of(model).losses
+    return None if losses is None else (lambda out, batch: losses(out, batch, model.cfg))
 
 
 def _from_dict(cls, d: dict):
@@ -181,7 +212,7 @@ def checkpoint_spec(ck: dict) -> ModelSpec:
     keys = ck["model_config"]
     family = meta.get("family") or (PG_BASE if "use_ssm_decoder" in keys else DENSE_BASE if "head_channels" in keys
                                     else "priormaskmap")
-    config_cls = {PG_BASE: PGMapNetConfig, DENSE_BASE: DenseConfig}.get(family, ModelConfig)
+    config_cls = FAMILIES[family].config_cls if family in FAMILIES else ModelConfig
     cfg = _from_dict(config_cls, ck["model_config"])
     return spec_of(cfg)
 
@@ -203,7 +234,8 @@ def load_network(checkpoint: Path | str, expect: str | None = None) -> tuple[Net
 
 
 __all__ = [
-    "BASE_MODELS", "DENSE_BASE", "PG_ABLATIONS", "PG_TABLE2", "PMM_ABLATIONS", "PMM_TABLE4", "ModelSpec", "build_network",
-    "canonical_name", "checkpoint_spec", "is_pgmapnet", "load_network", "loss_function", "name_of",
-    "network_eval_config", "network_grid", "parse_model", "spec_of", "with_ablations",
+    "BASE_MODELS", "DENSE_BASE", "FAMILIES", "PG_ABLATIONS", "PG_TABLE2", "PMM_ABLATIONS", "PMM_TABLE4", "Family",
+    "ModelSpec", "build_network", "canonical_name", "checkpoint_spec", "family_of", "has_pace", "load_network",
+    "loss_function", "name_of", "network_eval_config", "network_grid", "parse_model", "reads_sd_inputs", "spec_of",
+    "with_ablations",
 ]
