@@ -296,11 +296,18 @@ def test_a_line_every_drive_still_draws_is_not_retired_on_its_cells_alone(store)
     def removed(cfg):  # elements retired or trimmed; no fused line matches at match_tol_m 0 (as on AV2, where
         #                fusion left the line unmatched), so every prior line is a retire candidate
         ops, _ = diff_group(store, S.REGION, [S.TILE], cfg)
-        return sorted(o.element_id for o in ops if o.kind == "retire" or o.evidence.get("kind") == "trimmed")
+        return sorted(o.element_id for o in ops
+                      if o.kind == "retire" or (o.kind == "replace" and o.evidence.get("kind") == "trimmed"))
     assert removed(PatchConfig(match_tol_m=0.0)) == ["c1"]
     assert removed(PatchConfig(match_tol_m=0.0, retire_line_min_unseen_share=None)) == ["c1", "d1"]
     store.con.execute("UPDATE element_traversals SET missing_m = 50.0 WHERE element_id = 'd1'")
     assert removed(PatchConfig(match_tol_m=0.0)) == ["c1", "d1"]
+    # d1 runs through the tile (x -50..150 over a tile 0..50): trimmed, both sides outside the group stay
+    ops, _ = diff_group(store, S.REGION, [S.TILE], PatchConfig(match_tol_m=0.0))
+    d1 = [o for o in ops if o.element_id == "d1" or o.evidence.get("split_from") == "d1"]
+    assert sorted((o.kind, round(o.geom.length)) for o in d1) == [("add", 50), ("replace", 100)]
+    assert [o.attrs for o in d1 if o.kind == "add"] == [{"mark_type": "DASHED_WHITE"}]
+    assert all(o.geom.intersection(shapely.box(0.5, 0, 49.5, 50)).is_empty for o in d1)
 
 
 def test_a_stub_with_two_erroneous_cells_is_not_retired(tmp_path):

@@ -31,7 +31,8 @@
          `element_traversals`, changedet.evidence.vectors), with no more than `retire_vec_max_seen_by`
          of the drives that looked seeing it; an element
          mostly outside the group (< `retire_inside_share` of it inside) is trimmed instead
-         (a replace keeping its longest part outside the group);
+         (a replace keeping its longest part outside the group; a line running through the group keeps
+         its other side as an add with its attributes, evidence `split_from`: nothing outside the group is lost);
   5. writes one `candidate` patch per group with ops, provenance (base version, logs, support,
      per-tile evidence) and confidence; pending patches of the same tiles are superseded.
 Vetting (`changedet.patches.vet`) and applying (`changedet.patches.lifecycle`) come after.
@@ -583,6 +584,7 @@ def diff_group(store: MapStore, region: str, tile_ids: list[int], cfg: PatchConf
     # retire (or trim): unmatched prior with erroneous evidence on its cells, and the copied crossings above
     matched = set(by_prior) - set(copied)
     retired: set[str] = set()
+    split_off: list[tuple[MapElement, LineString, dict[str, Any]]] = []  # (trimmed element, its other part, evidence)
     for j, p in enumerate(prior):
         if j in matched:
             continue
@@ -604,21 +606,25 @@ def diff_group(store: MapStore, region: str, tile_ids: list[int], cfg: PatchConf
             ev["drawn_by_drives"] = True  # the drives' vectors still drew it: a reviewer should know
         if vec is not None:
             ev["vectors"] = vec
-        rest = None
+        parts: list[LineString] = []  # what is left of a line outside the group, longest first
         if share < cfg.retire_inside_share and isinstance(p.geom, LineString):
-            parts = [g for g in shapely.get_parts(p.geom.difference(area)) if isinstance(g, LineString)]
-            rest = max(parts, key=lambda g: g.length) if parts else None
-            if rest is not None and rest.length < cfg.min_trim_length_m:
-                rest = None
-        if rest is None:
+            parts = sorted((g for g in shapely.get_parts(p.geom.difference(area))
+                            if isinstance(g, LineString) and g.length >= cfg.min_trim_length_m),
+                           key=lambda g: -g.length)
+        if not parts:
             ops.append(Op("retire", p.id, p.cls, old_geom=p.geom, base_hash=hashes[p.id], evidence=ev))
             retired.add(p.id)
-        else:
-            ops.append(Op("replace", p.id, p.cls, geom=rest, attrs=None, old_geom=p.geom, base_hash=hashes[p.id],
+        else:  # the element keeps its longest part; a line running through the group keeps its other side too
+            ops.append(Op("replace", p.id, p.cls, geom=parts[0], attrs=None, old_geom=p.geom, base_hash=hashes[p.id],
                           evidence=ev | {"kind": "trimmed"}))
+            split_off.extend((p, g, ev) for g in parts[1:])
     # add: unmatched fused, stitched to the prior's end points
     keep_prior = [p for p in prior_all if p.id not in retired]
     k = 0
+    for p, g, ev in split_off:  # the far side of a trimmed line: the same line, its attributes kept
+        ops.append(Op("add", f"@{k}", p.cls, geom=g, attrs=dict(p.attrs),
+                      evidence=ev | {"kind": "trimmed", "split_from": p.id}))
+        k += 1
     for i, f in enumerate(fused):
         if i in match:
             continue
