@@ -22,8 +22,14 @@ from pathlib import Path
 
 import numpy as np
 
+from changedet.bench.sensor_realism import (
+    RealismConfig,
+    av2_sensor_logs,
+    log_pairs,
+    pace_class_shares,
+    picture,
+)
 from changedet.paths import shared_data_dir
-from changedet.bench.sensor_realism import RealismConfig, av2_sensor_logs, log_pairs, pace_shares, picture
 
 CHOICE_LOGS = ("7fab2350",)  # parameters and recipe chosen on these; every other log is held out
 SHOWN = ("observed", "above_ground", "contrast", "points_per_cell", "int_q50", "int_q90", "int_q99")
@@ -60,18 +66,23 @@ def main() -> None:
                 s = pair.synthetic_stats[band]
                 cells = [f"{r[k]:.3f}/{s[k]:.3f}={s[k] / r[k] if r[k] else float('nan'):.2f}" for k in SHOWN]
                 print(f"  {band:9s} " + " ".join(f"{c:>22s}" for c in cells))
-            real = pace_shares(model, pair.real, pair.vectors, cfg)
-            syn = pace_shares(model, pair.synthetic[0], pair.vectors, cfg)
+            real_by = pace_class_shares(model, pair.real, pair.vectors, cfg)
+            syn_by = pace_class_shares(model, pair.synthetic[0], pair.vectors, cfg)
+            real, syn = ({d: v["all"] for d, v in by.items()} for by in (real_by, syn_by))
             r0 = real[0.0]
             print("  PACE erroneous share of observed prior cells, prior moved " +
                   ", ".join(f"{d:g} m: real {real[d]:.3f} / synthetic {syn[d]:.3f}" for d in cfg.shifts_m))
             print(f"  real: moved 1.2 m / correct = {real.get(1.2, np.nan) / max(r0, 1e-9):.1f}x")
+            print("  by class, real (correct -> moved 1.2 m): " + ", ".join(
+                f"{k} {real_by[0.0][k]:.3f} -> {real_by.get(1.2, real_by[0.0])[k]:.3f}" for k in real_by[0.0] if k != "all"))
             if args.pictures:
                 print(f"  picture: {picture(pair, model, args.pictures / f'{log.name[:8]}_{pair.timestamp_ns}.png', cfg)}")
             rows.append({"log": log.name, "role": role, "timestamp_ns": pair.timestamp_ns, "sweeps": pair.sweeps,
                          "real": pair.real_stats, "synthetic": pair.synthetic_stats,
                          "pace_real": {str(k): v for k, v in real.items()},
-                         "pace_synthetic": {str(k): v for k, v in syn.items()}})
+                         "pace_synthetic": {str(k): v for k, v in syn.items()},
+                         "pace_real_by_class": {str(k): v for k, v in real_by.items()},
+                         "pace_synthetic_by_class": {str(k): v for k, v in syn_by.items()}})
     print("\nsummary (band 'all'): synthetic / real ratio, target "
           f"{RATIO_TARGET[0]}-{RATIO_TARGET[1]}; PACE erroneous share real, correct -> moved 1.2 m")
     for r in rows:

@@ -153,3 +153,28 @@ def test_nan_points_are_refused_naming_the_sweep(av2_dir, tmp_path):
     feather.write_feather(t.set_column(t.column_names.index("z"), "z", [z]), path)
     with pytest.raises(ValueError, match=rf"{ts}.feather: 1 of \d+ points have a non-finite"):
         read_sweep(log, ts)
+
+
+def test_the_realism_bench_splits_the_erroneous_share_by_prior_class():
+    """A network that calls every divider cell wrong and nothing else: dividers 100 %, boundaries 0 %, and
+    the overall share between them; moving the prior moves the divider cells with it."""
+    from changedet.bench.sensor_realism import RealismConfig, pace_class_shares
+    from mapstore.window import EgoVector
+
+    class DividerHater:  # PACE logits: erroneous where the prior raster has a divider, reliable elsewhere
+        def __call__(self, batch):
+            div = batch["prior_raster"][:, 0] > 0  # (B, H, W)
+            logits = torch.zeros(div.shape[0], 3, *div.shape[1:])
+            logits[:, ERRONEOUS] = torch.where(div, 5.0, -5.0)
+            return {"pace_logits": logits}
+
+    frame = np.zeros((3, 200, 100), np.float32)
+    frame[2] = 1.0  # every cell observed
+    vectors = [EgoVector(0, np.array([[-20.0, 2.0], [20.0, 2.0]]), "div"),
+               EgoVector(2, np.array([[-20.0, -6.0], [20.0, -6.0]]), "bnd")]
+    shares = pace_class_shares(DividerHater(), frame, vectors, RealismConfig(shifts_m=(0.0, 1.2)))
+    for d in (0.0, 1.2):
+        assert shares[d]["divider"] == pytest.approx(1.0)
+        assert shares[d]["boundary"] == pytest.approx(0.0)
+        assert 0.2 < shares[d]["all"] < 0.8
+        assert np.isnan(shares[d]["ped_crossing"])  # no crossing in the prior: no cells to judge

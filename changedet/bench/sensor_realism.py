@@ -110,18 +110,28 @@ def _pace_probs(model, frame: np.ndarray, vectors: list, shift_m: float) -> tupl
     return probs, pi["prior_raster"]
 
 
-def pace_shares(model, frame: np.ndarray, vectors: list, cfg: RealismConfig = RealismConfig()) -> dict[float, float]:
-    """{shift: erroneous share of the observed prior cells} for one (3, H, W) frame, PACE argmax."""
+def pace_class_shares(model, frame: np.ndarray, vectors: list,
+                      cfg: RealismConfig = RealismConfig()) -> dict[float, dict[str, float]]:
+    """{shift: {"all" and each class name: erroneous share of the observed prior cells}} for one (3, H, W)
+    frame, PACE argmax. A class's cells are those of its raster channel (a cell where two classes meet counts
+    for both); NaN where the frame observes none of them."""
     from changedet.frames.network import sensor_coverage
     from changedet.sensor.channels import observed_mask
+    from mapstore.elements import CLASS_NAMES
 
     cover = sensor_coverage(observed_mask(frame), cfg.coverage_gap_cells)
     out = {}
     for d in cfg.shifts_m:
         probs, raster = _pace_probs(model, frame, vectors, d)
-        cells = raster.any(axis=0) & cover
-        out[d] = float((probs.argmax(axis=0)[cells] == ERRONEOUS).mean()) if cells.any() else float("nan")
+        wrong = probs.argmax(axis=0) == ERRONEOUS  # (H, W)
+        masks = {"all": raster.any(axis=0)} | {name: raster[i] > 0 for i, name in enumerate(CLASS_NAMES)}
+        out[d] = {k: float(wrong[m & cover].mean()) if (m & cover).any() else float("nan") for k, m in masks.items()}
     return out
+
+
+def pace_shares(model, frame: np.ndarray, vectors: list, cfg: RealismConfig = RealismConfig()) -> dict[float, float]:
+    """{shift: erroneous share of the observed prior cells} for one (3, H, W) frame, PACE argmax."""
+    return {d: v["all"] for d, v in pace_class_shares(model, frame, vectors, cfg).items()}
 
 
 def picture(pair: SweepPair, model, path: Path, cfg: RealismConfig = RealismConfig()) -> Path:
@@ -146,4 +156,4 @@ def picture(pair: SweepPair, model, path: Path, cfg: RealismConfig = RealismConf
     return path
 
 
-__all__ = ["RealismConfig", "SweepPair", "av2_sensor_logs", "log_pairs", "moved", "pace_shares", "picture"]
+__all__ = ["RealismConfig", "SweepPair", "av2_sensor_logs", "log_pairs", "moved", "pace_class_shares", "pace_shares", "picture"]
