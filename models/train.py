@@ -149,13 +149,25 @@ def read_checkpoint(path: Path | str, map_location: str = "cpu") -> dict:
     return ck
 
 
+class WrongFamilyError(ValueError):
+    """A checkpoint of another network family (PGMapNet, the dense net) where a PriorMaskMap-family one is read;
+    `family` names what it holds."""
+
+    def __init__(self, message: str, family: str) -> None:
+        super().__init__(message)
+        self.family = family
+
+
 def load_weights(path: Path | str, map_location: str = "cpu") -> tuple[dict, ModelConfig, dict]:
     """-> (state_dict, ModelConfig, meta) of a PriorMaskMap-family checkpoint written by save_weights (or a
-    resume file); ValueError for a PGMapNet checkpoint (load those with changedet.frames.model_zoo.load_network)."""
+    resume file); WrongFamilyError for a checkpoint of another family, PGMapNet or the dense net (load those
+    with changedet.frames.model_zoo.load_network)."""
     ck = read_checkpoint(path, map_location)
     meta = ck.get("meta", {})
-    if meta.get("family") == "pgmapnet":
-        raise ValueError(f"{path}: holds a PGMapNet model ({meta.get('model', 'pgmapnet')!r}), not a PriorMaskMap-family one")
+    family = meta.get("family", "priormaskmap")  # checkpoints older than the field are PriorMaskMap-family
+    if family != "priormaskmap":
+        raise WrongFamilyError(f"{path}: holds a {family} network ({meta.get('model', family)!r}), not a "
+                               f"PriorMaskMap-family one", family)
     return ck["model"], model_config_from_dict(ck["model_config"]), meta
 
 
@@ -331,5 +343,5 @@ def train(
     return TrainResult(steps=step, horizon=horizon or step, elapsed_s=elapsed, last_loss=last, history=history)
 
 
-__all__ = ["TrainConfig", "TrainResult", "load_weights", "read_checkpoint", "lr_factor", "param_groups", "plot_losses", "save_weights",
+__all__ = ["TrainConfig", "TrainResult", "WrongFamilyError", "load_weights", "read_checkpoint", "lr_factor", "param_groups", "plot_losses", "save_weights",
            "train"]

@@ -36,7 +36,7 @@ from changedet.frames.dense_source import (
 )
 from changedet.frames.descriptions import DENSE, NETWORKS, SpecError, describe, parse_spec
 from changedet.frames.logs import list_logs, read_log
-from changedet.frames.network import FrameSourceError, InferConfig, ModelFrameSource
+from changedet.frames.network import FrameSourceError, InferConfig, ModelFrameSource, load_checkpoint
 from changedet.frames.outputs import quantize_class_probs
 from changedet.frames.snapshot import PriorSnapshot
 from changedet.frames.sources import bootstrap_model, make_source
@@ -158,6 +158,9 @@ def test_specs_and_a_missing_checkpoint(world, tmp_path, capsys):
         make_source("model", f"dense:{missing}").check()
     with pytest.raises(FrameSourceError, match="not the dense one"):
         load_dense_checkpoint(world["pmm"])
+    # the dense checkpoint where PACE's network belongs: said so, with where it goes instead
+    with pytest.raises(FrameSourceError, match=r"holds a dense network .*--vectors dense:"):
+        load_checkpoint(world["dense"])
     if not DEFAULT_DENSE_CHECKPOINT.exists():  # `--model dense`: the default checkpoint, named in the error
         with pytest.raises(FrameSourceError, match=f"no dense checkpoint at {DEFAULT_DENSE_CHECKPOINT}"):
             make_source("model", "dense").check()

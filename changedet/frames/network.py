@@ -167,10 +167,13 @@ def load_checkpoint(path: str | Path):
             f"no model checkpoint at {path}; train one (`changedet train --config tiny --out {path} --minutes M`) "
             f"or, for simulated logs, use the oracle frame source (--frames oracle)")
     from models.priormaskmap import build_model
-    from models.train import load_weights
+    from models.train import WrongFamilyError, load_weights
 
     try:
         state, cfg, _ = load_weights(path)
+    except WrongFamilyError as e:
+        raise FrameSourceError(f"{e}: the frames' PACE comes from PriorMaskMap (--checkpoint); a {e.family} "
+                               f"network's vectors are chosen with --vectors {e.family}:{path}") from None
     except ValueError as e:
         raise FrameSourceError(str(e)) from None
     if cfg.variant != "priormaskmap":
