@@ -8,7 +8,9 @@ on a fast backend (onnx by default), in the same process one after the other, ea
 - geometry: the final maps hold the same elements (per class, matched nearest first), the largest Hausdorff
   distance between matched elements (target <= 2 cm);
 - speed: the two runs' `process` time and the ratio (the first fast run also builds the export, cached
-  after by checkpoint hash: the median is the figure).
+  after by checkpoint hash: the median is the figure);
+- the reference run's own change figures (tile F1 with tp / fp / fn, false-update share, events found,
+  changed-area AP gain), so one pass also gives the change benchmark over the seeds.
 
     .venv/bin/python -m bench.bench_backend_equality [--backend onnx] [--seeds 0,1,2] [--maps val]
         [--changes 4] [--traversals 3] [--json-out F]
@@ -60,6 +62,15 @@ def geometry_gap(ref: list, fast: list) -> tuple[float, int]:
     return worst, unmatched + len(free)
 
 
+def change_figures(res: dict) -> dict:
+    """One `run_change_benchmark` result -> the change benchmark's headline figures."""
+    t, ev = res["tiles"], res["events"]
+    return {"tile_f1": round(t["f1"], 3), "tp": t["tp"], "fp": t["fp"], "fn": t["fn"],
+            "false_update_share": round(res["false_updates"]["share"], 4),
+            "events_found": f"{ev['detected']}/{ev['events']}",
+            "change_area_ap_gain": res["change_area_quality"].get("gain_points_present")}
+
+
 def compare(ref: dict, fast: dict) -> dict:
     """Two `final_state`s -> the equality figures of one run."""
     diff_tiles = sorted(t for t in set(ref["tiles"]) | set(fast["tiles"]) if ref["tiles"].get(t) != fast["tiles"].get(t))
@@ -87,13 +98,15 @@ def main() -> None:
         n = LANELET2_CHANGES if m.endswith(".osm") else args.changes
         for seed in (int(s) for s in args.seeds.split(",")):
             with tempfile.TemporaryDirectory(prefix="changedet-eq-") as tmp:
-                runs, secs = {}, {}
+                runs, secs, figures = {}, {}, {}
                 for b in ("torch", args.backend):
                     res = run_change_benchmark(m, n, args.traversals, seed, "model", checkpoint=args.checkpoint,
                                                workdir=Path(tmp) / b, backend=b)
                     runs[b], secs[b] = final_state(Path(tmp) / b), res["timings_s"]["process"]
+                    figures[b] = change_figures(res)
             row = {"map": Path(m).name, "seed": seed, **compare(runs["torch"], runs[args.backend]),
-                   "process_s": secs, "speedup": round(secs["torch"] / max(secs[args.backend], 1e-9), 3)}
+                   "process_s": secs, "speedup": round(secs["torch"] / max(secs[args.backend], 1e-9), 3),
+                   "change_figures": figures}
             rows.append(row)
             ok = row["tiles_differing"] == 0 and row["same_patches"] and row["elements_unmatched"] == 0 \
                 and row["max_geometry_gap_m"] <= GEOMETRY_ATOL_M
@@ -102,6 +115,10 @@ def main() -> None:
                   f"{row['elements_unmatched']}/{row['elements']}, max gap {row['max_geometry_gap_m'] * 100:.1f} cm, "
                   f"process {secs['torch']:.1f} s -> {secs[args.backend]:.1f} s ({row['speedup']:.2f}x)  "
                   f"{'IDENTICAL' if ok else 'DIFFERENT'}", flush=True)
+            f = figures["torch"]
+            print(f"    reference: tile F1 {f['tile_f1']:.2f} ({f['tp']} / {f['fp']} / {f['fn']}), false updates "
+                  f"{f['false_update_share'] * 100:.1f} %, events {f['events_found']}, changed-area AP gain "
+                  f"{f['change_area_ap_gain']}", flush=True)
     same = sum(r["tiles_differing"] == 0 and r["same_patches"] and r["elements_unmatched"] == 0
                and r["max_geometry_gap_m"] <= GEOMETRY_ATOL_M for r in rows)
     print(f"\n{same} of {len(rows)} runs identical (tiles, patches, geometry within {GEOMETRY_ATOL_M * 100:.0f} cm); "
