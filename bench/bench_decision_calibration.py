@@ -38,8 +38,10 @@ from changedet.evidence.traversal import EvidenceConfig
 from changedet.night import NightConfig
 from mapstore.store import MapStore
 
-VOTE_SHARES = (0.04, 0.06, 0.08, 0.10, 0.12, 0.15, 0.20)  # grid around the oracle's 0.04 and the old preset's 0.12
-ERR_MASSES = (4.0, 8.0, 12.0, 15.0, 20.0, 30.0)  # cell-equivalents (0.25 m^2 each)
+# grid around the oracle's 0.04 and the old preset's 0.12, and below them: a network whose unchanged rows never
+# vote at the oracle's floors (the realistic-sensor checkpoints of issue 28) has room under them
+VOTE_SHARES = (0.01, 0.02, 0.03, 0.04, 0.06, 0.08, 0.10, 0.12, 0.15, 0.20)
+ERR_MASSES = (1.0, 2.0, 3.0, 4.0, 8.0, 12.0, 15.0, 20.0, 30.0)  # cell-equivalents (0.25 m^2 each)
 VEC_METRES = (5.0, 10.0, 15.0, 20.0, 30.0, 45.0)  # metres of disagreement (a crossing's outline is ~28 m)
 VEC_SHARES = (0.0, 0.1, 0.2, 0.3, 0.5)  # ... over the prior + new length the drive saw well in the tile
 PACE_OFF = 1.0  # vote_share no row reaches: stage 2 also scores the vector votes alone
