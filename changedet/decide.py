@@ -138,18 +138,19 @@ NETWORK_SOURCES = tuple(NETWORKS)  # frame sources whose PACE comes from a netwo
 #       --worlds osm:kotka,osm:<shared data>/osm/krems.osm.gz,osm:<shared data>/osm/monaco.osm.gz
 # (three training towns; per world a no-change run with 3 nights x 8 random drives and an 8-change run, seed 0,
 # auto-apply off so no patch resets evidence; the kept stores re-decided over a grid of floors). Over the 37
-# changed tiles (checkpoint of 2026-12-18, training worlds with lines close together): the tile share at 0.04 / 4
-# finds 25 with no false tile (0.06 finds 24; no unchanged tile's row votes); element votes (a crossing's own
-# cells) at 0.4-0.8 add 1 more (a deleted crossing), still with no false tile, 0.9 none; mass floor 1-2 find
-# the same, 4-8 none. The rule (no false tile, then the most true tiles, then the fewest noise votes, then the
-# lowest tile floors and the strictest element share) gives 0.04 / 4 and elements 0.8 / 1. Vector votes
-# (`vec_min_m`, stage 2 of the same command) add no true tile at any floor and add noise votes; they stay off.
+# changed tiles, for the shipped checkpoint (realistic sensor, 2026-12-22): the tile share at 0.01 / 1 finds 26
+# with no false tile, 0.02 / 2 finds 24, the oracle's 0.04 / 4 finds 21 (this network's unchanged rows vote 0.1 %
+# at 0.01 / 1, 0.0 % at 0.04 / 4: its noise lies below both); element votes (a crossing's own cells) at 0.4-0.9
+# and mass 1-8 add no tile; vector votes (`vec_min_m`, stage 2) add noise votes and no true tile: they stay off.
+# The rule (no false tile, then the most true tiles, then the fewest noise votes, then the lowest tile floors
+# and the strictest element share) gives 0.01 / 1; the element votes stay 0.8 / 1 (what the previous checkpoint
+# was calibrated to, where they found a deleted crossing the tile share missed; here they change nothing).
 MODEL_DECISION = DecisionConfig(
-    vote_share=0.04,  # erroneous share of the tile's occupied mass; 0.06 loses one changed tile
-    min_err_mass=4.0,  # erroneous mass (cell-equivalents, 1 m^2); 8-15 lose 1-3 changed tiles
+    vote_share=0.01,  # erroneous share of the tile's occupied mass; 0.02 finds one changed tile fewer
+    min_err_mass=1.0,  # erroneous mass (cell-equivalents, 1 m^2); 2 finds one fewer (0.04 / 4: five fewer)
     err_cell_level=0.5,  # the cell level of the no-vote cap: unchanged from the oracle's
-    elem_vote_share=0.8,  # erroneous share of one crossing's own cells; 0.4-0.8 find the same tiles, 0.9 none
-    elem_min_mass=1.0,  # its own mass (metres x mean P); 4 loses both deleted crossings
+    elem_vote_share=0.8,  # erroneous share of one crossing's own cells (0.4-0.9 find the same tiles here)
+    elem_min_mass=1.0,  # its own mass (metres x mean P)
     # hit / false-alarm rates stay the oracle's: with these floors the measured false-alarm rate per vote is
     # ~0.001 (< the 0.05 assumed), so each vote is weighed conservatively
 )

@@ -34,8 +34,6 @@ def test_preset_chosen_by_frame_source_name():
     assert DecisionConfig.for_source("oracle") == DecisionConfig()
     assert DecisionConfig.for_source("model") is MODEL_DECISION
     assert DecisionConfig.for_source("pgmapnet") is MODEL_DECISION  # PACE still from PriorMaskMap
-    assert MODEL_DECISION.min_err_mass >= DecisionConfig().min_err_mass  # never below the oracle's floors
-    assert MODEL_DECISION.vote_share >= DecisionConfig().vote_share
     with pytest.raises(ValueError, match="camera"):
         DecisionConfig.for_source("camera")
 
@@ -65,6 +63,20 @@ def test_the_paper_recipes_noise_would_change_tiles_at_these_floors():
     """Why the floors belong to a checkpoint: the old network's noise passes them (it needed 0.10 / 20)."""
     votes, state = _tile_state(MODEL_DECISION, OLD_NOISE_ERR, OLD_NOISE_REL)
     assert votes.all() and state == "changed"
+
+
+def test_a_faint_but_steady_change_is_found_where_the_oracle_floors_miss_it():
+    """The realistic-sensor network reads a deleted crossing faintly (P(erroneous) ~0.5 on its cells): a tile
+    share of 0.02 and a mass of 2.5 cell-equivalents on every traversal. Its noise on unchanged tiles is far below
+    that (share <= 0.004, mass <= 0.5), so the calibrated floors find the change that the oracle's 0.04 / 4 miss,
+    and the noise still moves nothing."""
+    faint_err, faint_rel = 2.5, 120.0  # share 2.5 / 122.5 = 0.02
+    votes, state = _tile_state(MODEL_DECISION, faint_err, faint_rel)
+    assert votes.all() and state == "changed"
+    votes, state = _tile_state(DecisionConfig(), faint_err, faint_rel)
+    assert not votes.any() and state == "unchanged"
+    votes, state = _tile_state(MODEL_DECISION, NOISE_ERR, NOISE_REL)
+    assert not votes.any() and state == "unchanged"
 
 
 def test_model_preset_still_votes_on_a_deleted_divider():

@@ -94,7 +94,7 @@ def test_crossing_element_votes_turn_its_tiles_changed_and_nothing_else(tmp_path
 
 
 def test_element_vote_floors():
-    cells, err, rel = np.full(4, 5000), np.full(4, 3.0), np.full(4, 97.0)  # tile share 0.03, mass 3: no tile vote
+    cells, err, rel = np.full(4, 5000), np.full(4, 0.5), np.full(4, 99.5)  # tile share 0.005, mass 0.5: no tile vote
     share = np.array([0.0, 0.59, 0.6, 0.9])
     cfg = replace(MODEL_DECISION, elem_vote_share=0.6)
     votes, valid = traversal_votes(cells, err, rel, cfg, elem_share=share)
