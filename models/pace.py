@@ -103,14 +103,14 @@ def paint_context(sensor: torch.Tensor, raster: torch.Tensor, pc: PaintContext =
     0.10-0.14). PACE reads both, so that a line without paint counts as a deletion only where the frame's
     other lines show theirs (the label rule of `paint_blind_labels`)."""
     ground = (sensor[:, pc.density_ch] > 0) & (sensor[:, pc.height_ch].abs() < pc.ground_band_m)  # (B, H, W)
-    bright = (ground & (sensor[:, pc.intensity_ch] > pc.bright_level)).float()[:, None]  # (B, 1, H, W)
-    lines = (raster > OCC_THRESHOLD).float()  # (B, 3, H, W)
-    painted = lines[:, list(PAINT_CLASSES)].amax(dim=1) > 0  # (B, H, W)
+    bright = ground & (sensor[:, pc.intensity_ch] > pc.bright_level)  # (B, H, W)
+    lines = raster > OCC_THRESHOLD  # (B, 3, H, W)
+    painted = lines[:, list(PAINT_CLASSES)].any(dim=1)  # (B, H, W)
     seen = _near(ground, pc.near_cells) & painted  # prior paint cells where the ground was seen
-    shown = _near(bright[:, 0] > 0, pc.near_cells) & seen
-    asphalt = ground & ~_near(lines.amax(dim=1) > 0, pc.asphalt_cells)  # (B, H, W)
+    shown = _near(bright, pc.near_cells) & seen
+    asphalt = ground & ~_near(lines.any(dim=1), pc.asphalt_cells)  # (B, H, W)
     on = shown.flatten(1).sum(1) / seen.flatten(1).sum(1).clamp(min=1)  # (B,)
-    off = (bright[:, 0] > 0).logical_and(asphalt).flatten(1).sum(1) / asphalt.flatten(1).sum(1).clamp(min=1)
+    off = (bright & asphalt).flatten(1).sum(1) / asphalt.flatten(1).sum(1).clamp(min=1)
     return torch.stack([on, off], dim=1).to(sensor.dtype)  # (B, 2)
 
 

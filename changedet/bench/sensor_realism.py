@@ -3,7 +3,7 @@
 For every real sweep of the AV2 logs under a folder, `sweep_report` builds the real frame (the adapter:
 the sweeps of its frame interval, motion-compensated, normalised) and renders synthetic frames at the same
 pose from the same map (the log's own archive, with as many sweeps as the real frame holds), then measures
-both with `changedet.sensor.stats.frame_stats`. `pace_shares` runs a PriorMaskMap checkpoint on a frame
+both with `changedet.sensor.stats.frame_stats`. `pace_class_shares` runs a PriorMaskMap checkpoint on a frame
 with the correct prior and with the prior moved sideways (perpendicular to the ego's heading) and returns
 the erroneous share of the observed prior cells: the measure of issue 28.
 """
@@ -129,11 +129,6 @@ def pace_class_shares(model, frame: np.ndarray, vectors: list,
     return out
 
 
-def pace_shares(model, frame: np.ndarray, vectors: list, cfg: RealismConfig = RealismConfig()) -> dict[float, float]:
-    """{shift: erroneous share of the observed prior cells} for one (3, H, W) frame, PACE argmax."""
-    return {d: v["all"] for d, v in pace_class_shares(model, frame, vectors, cfg).items()}
-
-
 def picture(pair: SweepPair, model, path: Path, cfg: RealismConfig = RealismConfig()) -> Path:
     """One PNG per sweep: rows real / synthetic; columns intensity, height, density, the prior, and PACE's
     P(erroneous) with the correct prior and with it moved 1.2 m (or the largest shift)."""
@@ -156,4 +151,4 @@ def picture(pair: SweepPair, model, path: Path, cfg: RealismConfig = RealismConf
     return path
 
 
-__all__ = ["RealismConfig", "SweepPair", "av2_sensor_logs", "log_pairs", "moved", "pace_class_shares", "pace_shares", "picture"]
+__all__ = ["RealismConfig", "SweepPair", "av2_sensor_logs", "log_pairs", "moved", "pace_class_shares", "picture"]

@@ -47,9 +47,9 @@ def load_dense_checkpoint(path: str | Path):
     (models.train.save_weights through changedet.training / the model zoo).
 
     FrameSourceError when the file is missing or unusable, or holds another network."""
-    from changedet.frames.model_zoo import DENSE_BASE, family_of
+    from changedet.frames.model_zoo import DENSE_BASE
 
-    model, spec = load_vector_network(path, DENSE, lambda m: family_of(m).name == DENSE_BASE, "the dense one")
+    model, spec = load_vector_network(path, DENSE, DENSE_BASE, "the dense one")
     model.vectorize_cfg = None  # the source decodes the per-cell outputs itself (DenseSourceConfig)
     return model, spec.name
 

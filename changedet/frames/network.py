@@ -41,7 +41,6 @@ from __future__ import annotations
 
 import threading
 import zlib
-from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Protocol
@@ -188,12 +187,12 @@ def load_checkpoint(path: str | Path):
     return model, cfg
 
 
-def load_vector_network(path: str | Path, d: NetworkDescription, holds: Callable[[Any], bool], kind: str):
+def load_vector_network(path: str | Path, d: NetworkDescription, family: str, kind: str):
     """(network in eval mode, its ModelSpec) from the checkpoint `path` of the second network `d` of a frame
     source (PGMapNet, the dense net), loaded once per process and path (the cache PriorMaskMap's loads use).
 
-    FrameSourceError when the file is missing (naming how to train one), unusable, or holds a network for which
-    `holds(model)` is false (`kind` names what it should have been)."""
+    FrameSourceError when the file is missing (naming how to train one), unusable, or holds a network of another
+    family than `family` (model_zoo's family name; `kind` names what it should have been)."""
     path = Path(path)
     key = f"{d.spec}:{path.resolve()}"
     with _MODEL_LOCK:
@@ -207,7 +206,7 @@ def load_vector_network(path: str | Path, d: NetworkDescription, holds: Callable
         model, spec, _ = load_network(path)
     except ValueError as e:
         raise FrameSourceError(str(e)) from None
-    if not holds(model):
+    if spec.family != family:
         raise FrameSourceError(f"{path} holds a {spec.name!r} network, not {kind}; --model {d.spec}:PATH needs a "
                                f"checkpoint of `changedet train --model {d.spec}`")
     with _MODEL_LOCK:

@@ -182,9 +182,9 @@ def load_pg_checkpoint(path: str | Path):
     """(PGMapNet in eval mode, its BEVGrid, canonical model name) from a checkpoint (models.train.save_weights).
 
     FrameSourceError when the file is missing or unusable, or holds another network."""
-    from changedet.frames.model_zoo import PG_BASE, family_of, network_grid
+    from changedet.frames.model_zoo import PG_BASE, network_grid
 
-    model, spec = load_vector_network(path, PGMAPNET, lambda m: family_of(m).name == PG_BASE, "PGMapNet")
+    model, spec = load_vector_network(path, PGMAPNET, PG_BASE, "PGMapNet")
     return model, network_grid(model), spec.name
 
 
