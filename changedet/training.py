@@ -137,7 +137,7 @@ def run_training(config: str = "tiny", variant: str = "priormaskmap", out: Path 
                  model_cfg: AnyConfig | None = None, pg_cfg: PGInputConfig = PGInputConfig(),
                  init: Path | str | None = None, stage: str = "full",
                  pace_labels: tuple[int, int, float] | None = None, device: str = "cpu",
-                 paint_context: bool = False) -> dict:
+                 paint_context: bool = False, kerb_context: bool = False) -> dict:
     """Train (resuming if a resume file exists), save weights, validate, write the JSON; returns it.
 
     variant: a model name (changedet.frames.model_zoo, ablations included); range_name: PGMapNet's range;
@@ -146,7 +146,8 @@ def run_training(config: str = "tiny", variant: str = "priormaskmap", out: Path 
     JSON records it and the total steps); stage: "full" or "pace" (encoder + PACE alone, PACE_STAGE_BATCH);
     pace_labels: (tolerance cells, ignore cells, erroneous weight) of the PACE loss, set on the network's
     config (a recipe's); device: "cpu" or "cuda" (mixed precision), for a run that makes its own TrainConfig;
-    paint_context: give an --init checkpoint without it PACE's paint-context input (`widen_paint_context`)."""
+    paint_context, kerb_context: give an --init checkpoint without them PACE's paint- / kerb-context input
+    (`widen_context`)."""
     if stage not in STAGES:
         raise ValueError(f"unknown stage {stage!r}; expected one of {', '.join(STAGES)}")
     torch.set_num_threads(run.threads)
@@ -164,9 +165,9 @@ def run_training(config: str = "tiny", variant: str = "priormaskmap", out: Path 
         model, init_meta = build_network(spec), None
     else:  # fine-tuning: the checkpoint's network, config included (older checkpoints keep their options)
         model, spec, init_meta = _load_init(spec.name, Path(init))
-        if paint_context:
-            model, spec = widen_paint_context(model, spec)
-            init_meta["widened"] = "pace_paint_context"
+        if paint_context or kerb_context:
+            model, spec, grown = widen_context(model, spec, paint_context, kerb_context)
+            init_meta["widened"] = grown
         model_cfg = spec.cfg
         model.train()
     pg = reads_sd_inputs(model)
@@ -223,20 +224,24 @@ def run_training(config: str = "tiny", variant: str = "priormaskmap", out: Path 
     return meta
 
 
-def widen_paint_context(model: torch.nn.Module, spec):
-    """A PriorMaskMap without PACE's paint-context input -> the same network with it (`models.pace.paint_context`),
-    the new input weights zero (`models.train.load_widened`): identical outputs until fine-tuning uses them."""
+def widen_context(model: torch.nn.Module, spec, paint: bool, kerb: bool):
+    """A PriorMaskMap without PACE's paint- and/or kerb-context input -> the same network with them
+    (`models.pace.frame_context`), the new input weights zero (`models.train.load_widened`): identical outputs
+    until fine-tuning uses them. Returns (network, spec, the config fields turned on)."""
     from models.priormaskmap import build_model
     from models.train import load_widened
 
     cfg = spec.cfg
     if not isinstance(cfg, ModelConfig) or cfg.variant != "priormaskmap":
-        raise ValueError(f"--paint-context widens PriorMaskMap's PACE; {spec.name} has none")
-    if cfg.pace_paint_context:
-        return model, spec
-    wide = build_model(dataclasses.replace(cfg, pace_paint_context=True))
+        raise ValueError(f"--paint-context / --kerb-context widen PriorMaskMap's PACE; {spec.name} has none")
+    if paint and not cfg.pace_paint_context and cfg.pace_kerb_context:  # new channels go last: paint must come first
+        raise ValueError("this checkpoint reads the kerb context without the paint context; it cannot be widened")
+    grown = [f for f, on in (("pace_paint_context", paint), ("pace_kerb_context", kerb)) if on and not getattr(cfg, f)]
+    if not grown:
+        return model, spec, grown
+    wide = build_model(dataclasses.replace(cfg, **{f: True for f in grown}))
     load_widened(wide, model.state_dict())
-    return wide, dataclasses.replace(spec, cfg=wide.cfg)
+    return wide, dataclasses.replace(spec, cfg=wide.cfg), grown
 
 
 def _load_init(name: str, init: Path) -> tuple[torch.nn.Module, object, dict]:

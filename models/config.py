@@ -20,7 +20,7 @@ from dataclasses import dataclass
 
 VARIANTS = ("priormaskmap", "noprior", "hrmapnet")
 # fields that checkpoints written before the field existed lack: the value that reproduces those networks
-LEGACY_FIELD_VALUES = {"anchor_queries": False, "pace_paint_context": False}
+LEGACY_FIELD_VALUES = {"anchor_queries": False, "pace_paint_context": False, "pace_kerb_context": False}
 
 
 @dataclass(frozen=True)
@@ -52,6 +52,8 @@ class ModelConfig:
     pace_head_channels: int = 16  # ours: width of the full-resolution output head
     # ours (issue 28): PACE also reads whether the frame shows paint at all (models.pace.paint_context)
     pace_paint_context: bool = True
+    # ours (issue 28): ... and whether its ground marks the road boundaries at all (models.pace.kerb_context)
+    pace_kerb_context: bool = True
     mix_alpha: float = 0.5  # paper Eq. 3: patch ~ Bernoulli(0.5) takes the GT raster
     mix_patch: int = 20  # ours: Eq. 3 patch size in cells (6 m x 6 m)
     pace_focal_gamma: float = 2.0  # ours: focal loss gamma (RetinaNet value), paper names focal loss

@@ -17,7 +17,7 @@ import torch.nn.functional as F
 
 from models.config import ModelConfig
 from models.matcher import HungarianMatcher
-from models.pace import EMPTY, ERRONEOUS, IGNORE, paint_blind_labels, tolerant_pace_labels
+from models.pace import EMPTY, ERRONEOUS, IGNORE, kerb_blind_labels, paint_blind_labels, tolerant_pace_labels
 
 COS_EPS = 1e-6  # cosine similarity epsilon for zero-length edges
 
@@ -38,14 +38,19 @@ def softmax_focal_loss(logits: torch.Tensor, labels: torch.Tensor, gamma: float)
 
 
 def pace_loss(pace_logits: torch.Tensor, gt_raster: torch.Tensor, prior_raster: torch.Tensor,
-              cfg: ModelConfig, paint_seen: torch.Tensor | None = None) -> torch.Tensor:
+              cfg: ModelConfig, paint_seen: torch.Tensor | None = None,
+              kerb_seen: torch.Tensor | None = None) -> torch.Tensor:
     """PACE focal loss: logits (B, 3, H, W) against the labels (Eq. 2, or its tolerant form when the config
     sets a tolerance) of the raster PACE saw (B, 3, H, W); normalised by the non-empty labelled cells.
-    paint_seen (B,) bool: frames without paint ignore the paint-only erroneous cells (`paint_blind_labels`)."""
+    paint_seen (B,) bool: frames without paint ignore the paint-only erroneous cells (`paint_blind_labels`);
+    kerb_seen (B,) bool: frames whose ground does not mark the boundaries ignore the boundary-only ones
+    (`kerb_blind_labels`)."""
     labels = tolerant_pace_labels(gt_raster, prior_raster, cfg.pace_tolerance_cells, cfg.pace_ignore_cells)
+    band = max(cfg.pace_tolerance_cells + cfg.pace_ignore_cells, 1)
     if paint_seen is not None:
-        band = max(cfg.pace_tolerance_cells + cfg.pace_ignore_cells, 1)
         labels = paint_blind_labels(labels, gt_raster, prior_raster, paint_seen, band)
+    if kerb_seen is not None:
+        labels = kerb_blind_labels(labels, gt_raster, prior_raster, kerb_seen, band)
     valid = labels != IGNORE  # (B, H, W)
     weight = torch.where(labels == ERRONEOUS, cfg.pace_err_weight, 1.0) * valid  # (B, H, W)
     per_cell = softmax_focal_loss(pace_logits, labels.clamp(min=0), cfg.pace_focal_gamma) * weight
@@ -56,7 +61,7 @@ def pace_loss(pace_logits: torch.Tensor, gt_raster: torch.Tensor, prior_raster: 
 def pace_stage_losses(outputs: dict, batch: dict, cfg: ModelConfig) -> dict[str, torch.Tensor]:
     """The PACE-first stage's loss (models.priormaskmap.PACEStage outputs): the PACE term alone."""
     pace = pace_loss(outputs["pace_logits"], batch["gt_raster"].float(), outputs["prior_raster_used"], cfg,
-                     batch.get("paint_seen"))
+                     batch.get("paint_seen"), batch.get("kerb_seen"))
     return {"pace": pace, "total": pace}
 
 
@@ -138,6 +143,6 @@ def compute_losses(outputs: dict, batch: dict, cfg: ModelConfig) -> dict[str, to
         )
         if outputs.get("pace_logits") is not None:
             losses["pace"] = pace_loss(outputs["pace_logits"], gt_raster, outputs["prior_raster_used"], cfg,
-                                       batch.get("paint_seen"))
+                                       batch.get("paint_seen"), batch.get("kerb_seen"))
     losses["total"] = sum(losses.values())
     return losses

@@ -114,6 +114,80 @@ def paint_context(sensor: torch.Tensor, raster: torch.Tensor, pc: PaintContext =
     return torch.stack([on, off], dim=1).to(sensor.dtype)  # (B, 2)
 
 
+@dataclass(frozen=True)
+class KerbContext:
+    """How PACE measures whether a frame's ground marks the road boundaries at all (issue 28).
+
+    A kerb shows as a raised step on the far side of a boundary, a sidewalk as brighter ground; where the
+    ground runs on past the boundary at road level and brightness (parking, driveways), neither shows. The
+    channels are those of `PaintContext`."""
+
+    raised_m: tuple[float, float] = (0.06, 0.35)  # an observed cell this high above the ground is a step
+    near_cells: int = 1  # a prior boundary cell counts as marked when a raised (or bright) cell lies this close
+    asphalt_cells: int = 3  # a ground cell this far from every prior line is road (0.9 m)
+
+
+KERB_CONTEXT = KerbContext()
+KERB_CONTEXT_CHANNELS = 3  # raised share on the prior's boundaries, raised share on the road, bright share on boundaries
+
+
+def kerb_context(sensor: torch.Tensor, raster: torch.Tensor, kc: KerbContext = KERB_CONTEXT,
+                 pc: PaintContext = PAINT_CONTEXT) -> torch.Tensor:
+    """Does the frame's ground mark the road boundaries? sensor (B, C_s, H, W), prior raster M_R (B, 3, H, W)
+    -> (B, 3) in [0, 1]: the share of the prior's observed boundary cells with a raised cell within
+    `near_cells`, the share of the road's ground cells that read as raised (the frame's height noise), and
+    the share of the observed boundary cells with a bright ground cell within `near_cells` (a sidewalk).
+
+    Measured on the shared sweeps: the choice log (7fab2350) reads about as many raised cells on its boundaries
+    as on its road (no kerb shows); synthetic frames with a kerb read two to three times more. PACE reads all
+    three, so that a boundary with nothing beside it counts as moved only where the frame's other boundaries
+    show their kerb (the label rule of `kerb_blind_labels`)."""
+    obs = sensor[:, pc.density_ch] > 0  # (B, H, W)
+    h = sensor[:, pc.height_ch]
+    raised = obs & (h > kc.raised_m[0]) & (h < kc.raised_m[1])  # (B, H, W)
+    ground = obs & (h.abs() < pc.ground_band_m)
+    bright = ground & (sensor[:, pc.intensity_ch] > pc.bright_level)
+    lines = raster > OCC_THRESHOLD  # (B, 3, H, W)
+    seen = lines[:, KERB_CLASS] & _near(obs, kc.near_cells)  # prior boundary cells where the frame saw something
+    road = ground & ~_near(lines.any(dim=1), kc.asphalt_cells)  # (B, H, W)
+    n_seen = seen.flatten(1).sum(1).clamp(min=1)  # (B,)
+    on = (_near(raised, kc.near_cells) & seen).flatten(1).sum(1) / n_seen
+    off = (raised & road).flatten(1).sum(1) / road.flatten(1).sum(1).clamp(min=1)
+    walk = (_near(bright, kc.near_cells) & seen).flatten(1).sum(1) / n_seen
+    return torch.stack([on, off, walk], dim=1).to(sensor.dtype)  # (B, 3)
+
+
+def context_channels(cfg: ModelConfig) -> int:
+    """The frame-level context channels PACE reads after the raster (paint, then kerb)."""
+    return PAINT_CONTEXT_CHANNELS * cfg.pace_paint_context + KERB_CONTEXT_CHANNELS * cfg.pace_kerb_context
+
+
+def frame_context(sensor: torch.Tensor, raster: torch.Tensor, cfg: ModelConfig) -> torch.Tensor:
+    """(B, context_channels(cfg)) the frame-level context PACE reads: `paint_context`, then `kerb_context`."""
+    parts = ([paint_context(sensor, raster)] if cfg.pace_paint_context else []) + (
+        [kerb_context(sensor, raster)] if cfg.pace_kerb_context else [])
+    return torch.cat(parts, dim=1)
+
+
+def kerb_blind_labels(labels: torch.Tensor, gt_raster: torch.Tensor, prior_raster: torch.Tensor,
+                      kerb_seen: torch.Tensor, band_cells: int) -> torch.Tensor:
+    """The label rule for frames whose ground does not mark the road boundary (issue 28).
+
+    labels (B, H, W); rasters (B, 3, H, W); kerb_seen (B,) bool. Where a frame shows no kerb step and its
+    ground runs on past the boundary as road, a boundary of the prior that the world lacks (or one of the
+    world that the prior lacks) is not something the ground could tell: its erroneous cells (within
+    band_cells of those boundaries and away from every painted line) become IGNORE. Where the frame's
+    kerbs show, a boundary without one stays erroneous. Returns a new (B, H, W) tensor."""
+    blind = ~kerb_seen.bool()
+    if not bool(blind.any()):
+        return labels
+    occ = lambda r, cls: (r[:, list(cls)] > OCC_THRESHOLD).any(dim=1)  # noqa: E731  (B, H, W)
+    kerb = _near(occ(gt_raster, (KERB_CLASS,)) | occ(prior_raster, (KERB_CLASS,)), band_cells)
+    paint = _near(occ(gt_raster, PAINT_CLASSES) | occ(prior_raster, PAINT_CLASSES), band_cells)
+    hide = blind[:, None, None] & kerb & ~paint & (labels == ERRONEOUS)
+    return torch.where(hide, torch.full_like(labels, IGNORE), labels)
+
+
 def paint_blind_labels(labels: torch.Tensor, gt_raster: torch.Tensor, prior_raster: torch.Tensor,
                        paint_seen: torch.Tensor, band_cells: int) -> torch.Tensor:
     """The label rule for frames whose lidar shows no paint at all (issue 28).
@@ -164,15 +238,16 @@ class PACE(nn.Module):
         super().__init__()
         c, g, k = cfg.embed_dim, cfg.norm_groups, cfg.num_classes
         self.stride = cfg.bev_stride
-        # the frame's paint context (two scalars, broadcast) joins the raster as the last input channels
-        self.paint = PAINT_CONTEXT_CHANNELS if cfg.pace_paint_context else 0
-        self.inp = conv_gn_relu(c + k + self.paint, c, g)
+        # the frame's context (paint, kerb: a few scalars, broadcast) joins the raster as the last input channels
+        self.cfg = cfg
+        self.context = context_channels(cfg)
+        self.inp = conv_gn_relu(c + k + self.context, c, g)
         self.downs = nn.ModuleList([conv_gn_relu(c, c, g, stride=2) for _ in range(cfg.pace_levels)])
         self.ups = nn.ModuleList([conv_gn_relu(2 * c, c, g) for _ in range(cfg.pace_levels)])
         hc = cfg.pace_head_channels
         self.head_in = nn.Conv2d(c, hc, 1)
         self.head = nn.Sequential(  # full resolution: 1x1 mixing, then a 3x3 to the logits (CPU budget)
-            nn.Conv2d(hc + cfg.stem_channels + k + self.paint, hc, 1, bias=False),
+            nn.Conv2d(hc + cfg.stem_channels + k + self.context, hc, 1, bias=False),
             nn.GroupNorm(math.gcd(g, hc), hc),
             nn.ReLU(inplace=True),
             nn.Conv2d(hc, 3, 3, padding=1),
@@ -181,15 +256,15 @@ class PACE(nn.Module):
     def forward(self, f_bev: torch.Tensor, stem: torch.Tensor, raster: torch.Tensor,
                 sensor: torch.Tensor | None = None) -> torch.Tensor:
         """f_bev (B, C, h, w), stem (B, C_stem, H, W), raster M_R (B, 3, H, W), sensor (B, C_s, H, W) (read
-        only with cfg.pace_paint_context: `paint_context`) -> logits (B, 3, H, W)."""
+        only with a frame context: `frame_context`) -> logits (B, 3, H, W)."""
         r_small = F.max_pool2d(raster, self.stride) if self.stride > 1 else raster  # (B, 3, h, w)
         r_full = raster
-        if self.paint:
+        if self.context:
             if sensor is None:
-                raise ValueError("PACE with pace_paint_context needs the sensor frame")
-            ctx = paint_context(sensor, raster)[:, :, None, None]  # (B, 2, 1, 1)
-            r_small = torch.cat([r_small, ctx.expand(-1, -1, *r_small.shape[-2:])], dim=1)  # (B, 5, h, w)
-            r_full = torch.cat([raster, ctx.expand(-1, -1, *raster.shape[-2:])], dim=1)  # (B, 5, H, W)
+                raise ValueError("PACE with a frame context (pace_paint_context, pace_kerb_context) needs the sensor frame")
+            ctx = frame_context(sensor, raster, self.cfg)[:, :, None, None]  # (B, X, 1, 1)
+            r_small = torch.cat([r_small, ctx.expand(-1, -1, *r_small.shape[-2:])], dim=1)  # (B, 3 + X, h, w)
+            r_full = torch.cat([raster, ctx.expand(-1, -1, *raster.shape[-2:])], dim=1)  # (B, 3 + X, H, W)
         x = self.inp(torch.cat([f_bev, r_small], dim=1))  # (B, C, h, w)
         skips = []
         for down in self.downs:

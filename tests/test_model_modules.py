@@ -89,7 +89,7 @@ def test_pace_shapes(batch):
     assert pace(f, stem, batch["prior_raster"], batch["sensor"]).shape == (B, 3, 200, 100)
     with pytest.raises(ValueError, match="needs the sensor frame"):  # the paint context reads the frame
         pace(f, stem, batch["prior_raster"])
-    assert PACE(replace(cfg, pace_paint_context=False))(f, stem, batch["prior_raster"]).shape == (B, 3, 200, 100)
+    assert PACE(replace(cfg, pace_paint_context=False, pace_kerb_context=False))(f, stem, batch["prior_raster"]).shape == (B, 3, 200, 100)
     for stride in (1, 2):  # other feature resolutions build too
         c2 = replace(cfg, bev_stride=stride, embed_dim=32, encoder_blocks=1)
         f2, s2 = BEVEncoder(c2)(batch["sensor"][:1])

@@ -55,7 +55,8 @@ def test_a_deleted_line_lowers_the_shown_share_only_in_proportion():
 
 
 def test_widening_keeps_the_outputs_and_old_checkpoints_keep_their_inputs():
-    narrow_cfg = dataclasses.replace(tiny(), pace_paint_context=False, embed_dim=32, encoder_blocks=1)
+    narrow_cfg = dataclasses.replace(tiny(), pace_paint_context=False, pace_kerb_context=False, embed_dim=32,
+                                     encoder_blocks=1)
     torch.manual_seed(0)
     narrow = build_model(narrow_cfg).eval()
     wide = build_model(dataclasses.replace(narrow_cfg, pace_paint_context=True)).eval()

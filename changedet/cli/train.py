@@ -42,6 +42,8 @@ def train_cmd(
                                "nightly: mostly correct priors with local changes, more towns, tolerant PACE labels."),
     paint_context: bool = typer.Option(False, "--paint-context", help="With --init: give a PriorMaskMap checkpoint "
                                        "without it PACE's paint-context input (new weights zero; issue 28)."),
+    kerb_context: bool = typer.Option(False, "--kerb-context", help="With --init: give a PriorMaskMap checkpoint "
+                                      "without it PACE's kerb-context input (new weights zero; issue 28)."),
     as_json: bool = typer.Option(False, "--json"),
 ) -> None:
     """Train a model on the geography-split train set (resumes an interrupted run of the same --out)."""
@@ -72,7 +74,8 @@ def train_cmd(
                                                                  data_cfg=data_cfg, do_validate=not no_validate,
                                                                  range_name=range_name, init=init, stage=stage,
                                                                  pace_labels=labels, device=device, pg_cfg=rec.pg,
-                                                                 paint_context=paint_context)
+                                                                 paint_context=paint_context,
+                                                                 kerb_context=kerb_context)
     except ValueError as e:
         fail(str(e))
     if as_json:

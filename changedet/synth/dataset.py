@@ -31,14 +31,14 @@ import numpy as np
 import torch
 
 from changedet.paths import project_data_dir, shared_data_dir
+from changedet.sensor.randomize import SensorRandomization, draw_sensor, kerb_seen, paint_seen
+from changedet.sensor.synthetic import SensorConfig, dashed_flags, render_frame
 from changedet.synth.bias import TOPOLOGY_BIASES, LocalChangeConfig, biased_prior, local_prior, local_world
 from changedet.synth.drives import DriveConfig, plan_traversals
 from changedet.synth.procedural import ProceduralConfig, procedural_world
 from changedet.synth.sd_anchors import ANCHOR_KEYS
 from changedet.synth.segments import SegmentConfig, segment_world
 from changedet.synth.style import StyleConfig, style_world
-from changedet.sensor.randomize import SensorRandomization, draw_sensor, paint_seen
-from changedet.sensor.synthetic import SensorConfig, dashed_flags, render_frame
 from changedet.synth.world import World
 from mapstore.window import WindowIndex
 from models.bev import DEFAULT_GRID, BEVGrid, nearest_first, rasterize
@@ -47,9 +47,10 @@ from models.bev import DEFAULT_GRID, BEVGrid, nearest_first, rasterize
 # as prior (upper bound); "none" = no prior at all (empty prior: zero raster, no valid instance).
 EVAL_BIASES: tuple[str, ...] = ("mixed",) + TOPOLOGY_BIASES + ("rotation", "none", "clean")
 TRAIN_WORLDS: tuple[str, ...] = ("osm:helsinki", "osm:kotka", "procedural")
-CACHE_VERSION = 4  # bump when the cached arrays change meaning (2: OSM lane lines dashed, AV2 seams dropped;
+CACHE_VERSION = 5  # bump when the cached arrays change meaning (2: OSM lane lines dashed, AV2 seams dropped;
 #                    3: gt_dashed kept, for frames re-rendered from a changed world; 4: the realistic sensor
-#                    (changedet.sensor: world around the road, normalised intensity) and paint_seen kept)
+#                    (changedet.sensor: world around the road, normalised intensity) and paint_seen kept;
+#                    5: kerb_seen kept)
 
 
 PRIOR_MIXES: tuple[str, ...] = ("paper", "nightly")
@@ -143,6 +144,7 @@ class BaseFrames:
     poses: np.ndarray  # (F, 3) float64 x, y, yaw in the world's frame
     world: np.ndarray  # (F,) str world name
     paint_seen: np.ndarray  # (F,) bool: the frame's lidar shows paint (models.pace's label rule when it does not)
+    kerb_seen: np.ndarray  # (F,) bool: the frame's ground marks the road boundary (kerb step or sidewalk)
 
     def __len__(self) -> int:
         return len(self.sensor)
@@ -192,7 +194,7 @@ class BaseFrames:
         out["gt_cls"] = np.concatenate([_pad_k(p.gt_cls, k, -1) for p in parts])
         out["gt_pts"] = np.concatenate([_pad_k(p.gt_pts, k, 0.0) for p in parts])
         out["gt_dashed"] = np.concatenate([_pad_k(p.gt_dashed, k, False) for p in parts])
-        for name in ("sensor", "full_pts", "full_len", "full_cls", "poses", "world", "paint_seen"):
+        for name in ("sensor", "full_pts", "full_len", "full_cls", "poses", "world", "paint_seen", "kerb_seen"):
             out[name] = np.concatenate([getattr(p, name) for p in parts])
         out["full_frame"], out["full_start"] = np.concatenate(frames), np.concatenate(starts)
         return cls(**out)
@@ -341,7 +343,7 @@ def generate_frames(world: World, n_frames: int, rng: np.random.Generator, cfg: 
             fcfg = draw_sensor(rng, sensor_cfg, randomization) if randomization is not None else sensor_cfg
             sensor.append(render_frame(full, rng, fcfg, pose=(x, y, yaw), dashed=dashed,
                                        grid=grid).astype(np.float16))
-            seen.append(paint_seen(fcfg))
+            seen.append((paint_seen(fcfg), kerb_seen(fcfg)))
             c = np.full(cfg.max_gt, -1, np.int64)
             p = np.zeros((cfg.max_gt, cfg.num_points, 2), np.float32)
             d = np.zeros(cfg.max_gt, bool)
@@ -363,7 +365,7 @@ def generate_frames(world: World, n_frames: int, rng: np.random.Generator, cfg: 
         full_start=np.concatenate([[0], np.cumsum(lens)[:-1]]).astype(np.int64), full_len=lens,
         full_cls=np.asarray(full_cls, np.int64), full_frame=np.asarray(full_frame, np.int64),
         poses=np.asarray(poses, np.float64), world=np.asarray([world.name] * len(sensor)),
-        paint_seen=np.asarray(seen, bool),
+        paint_seen=np.asarray([p for p, _ in seen], bool), kerb_seen=np.asarray([k for _, k in seen], bool),
     )
 
 
@@ -522,10 +524,11 @@ def make_prior(true_vectors: list[tuple[int, np.ndarray]], bias: str, rng: np.ra
 def draw_inputs(frames: BaseFrames, i: int, bias: str, rng: np.random.Generator, cfg: DatasetConfig = DatasetConfig(),
                 grid: BEVGrid = DEFAULT_GRID
                 ) -> tuple[list[tuple[int, np.ndarray]], list[tuple[int, np.ndarray]] | None, np.ndarray | None,
-                           bool | None]:
+                           tuple[bool, bool] | None]:
     """Frame i's prior, and where the draw changes the WORLD instead (a nightly local change on the world
     side, `NightlyPriorMix.world_side`), the changed world's vectors and its sensor frame (3, H, W) rendered
-    at the frame's pose, and whether that frame shows paint; (prior, None, None, None) otherwise. The prior of a
+    at the frame's pose, and whether that frame shows paint and marks its kerbs ((paint, kerb) bools);
+    (prior, None, None, None) otherwise. The prior of a
     world-side frame is the frame's true map, the map as it was before the road changed."""
     true = frames.true_vectors(i)
     kind = None
@@ -540,7 +543,7 @@ def draw_inputs(frames: BaseFrames, i: int, bias: str, rng: np.random.Generator,
                 rnd = cfg.sensor_randomization
                 scfg = draw_sensor(rng, SensorConfig(), rnd) if rnd is not None else SensorConfig()
                 sensor = render_frame(world, rng, scfg, pose=tuple(frames.poses[i]), dashed=dashed, grid=grid)
-                return true, world, sensor, paint_seen(scfg)
+                return true, world, sensor, (paint_seen(scfg), kerb_seen(scfg))
             return true, None, None, None  # no site for any change in this frame: a clean prior
     return make_prior(true, bias, rng, cfg, kind), None, None, None
 
@@ -548,12 +551,12 @@ def draw_inputs(frames: BaseFrames, i: int, bias: str, rng: np.random.Generator,
 def make_sample(frames: BaseFrames, i: int, prior: list[tuple[int, np.ndarray]], cfg: DatasetConfig = DatasetConfig(),
                 grid: BEVGrid = DEFAULT_GRID, capacity: int | None = None,
                 truth: list[tuple[int, np.ndarray]] | None = None, sensor: np.ndarray | None = None,
-                seen: bool | None = None) -> dict:
+                seen: tuple[bool, bool] | None = None) -> dict:
     """Frame i with a prior -> numpy arrays of one sample (model tensor interface, no batch axis).
 
     capacity: prior instance slots (default cfg.max_prior, the network's N; evaluation sets use
     cfg.eval_prior_capacity). truth / sensor / seen: a changed world's vectors, sensor frame (3, H, W) and
-    paint flag in place of the frame's own (`draw_inputs`)."""
+    (paint, kerb) flags in place of the frame's own (`draw_inputs`)."""
     truth = frames.true_vectors(i) if truth is None else truth
     n_slots = cfg.max_prior if capacity is None else capacity
     raster_prior = prior  # M_R shows every prior vector in range: a raster has no instance limit
@@ -570,7 +573,8 @@ def make_sample(frames: BaseFrames, i: int, prior: list[tuple[int, np.ndarray]],
         "prior_raster": rasterize(raster_prior, grid).astype(np.float32),  # (3, H, W)
         "gt_raster": rasterize(truth, grid).astype(np.float32),  # (3, H, W)
         "gt_labels": np.asarray([c for c, _ in truth], np.int64),  # (K,)
-        "paint_seen": np.asarray(bool(frames.paint_seen[i]) if seen is None else seen),  # () bool
+        "paint_seen": np.asarray(bool(frames.paint_seen[i]) if seen is None else seen[0]),  # () bool
+        "kerb_seen": np.asarray(bool(frames.kerb_seen[i]) if seen is None else seen[1]),  # () bool
         "gt_pts": (np.stack([grid.normalize(p) for _, p in truth]).astype(np.float32)
                    if truth else np.zeros((0, cfg.num_points, 2), np.float32)),  # (K, 20, 2)
     }
@@ -585,7 +589,7 @@ def _to_n_points(p: np.ndarray, n: int) -> np.ndarray:
 # keys that only some samples carry (PGMapNet's sd_raster (1, H, W), memory_raster (3, H, W) and its anchors
 # anchor_pts (A, P, 2), anchor_cls (A,), anchor_valid (A,), computed at batch time by changedet.synth.pg_inputs);
 # stacked when every sample has them
-OPTIONAL_KEYS: tuple[str, ...] = ("sd_raster", "memory_raster", "paint_seen") + ANCHOR_KEYS
+OPTIONAL_KEYS: tuple[str, ...] = ("sd_raster", "memory_raster", "paint_seen", "kerb_seen") + ANCHOR_KEYS
 
 
 def collate(samples: list[dict]) -> dict:
