@@ -325,6 +325,26 @@ def test_a_stub_with_two_erroneous_cells_is_not_retired(tmp_path):
         assert sorted((o.kind, o.element_id) for o in ops) == [("retire", "c1"), ("retire", "stub")]
 
 
+def test_a_refinement_leaves_a_long_line_on_its_course_outside_the_patch():
+    """A 200 m prior divider of two vertices, re-striped 1.5 m over the whole tile of the patch: the refined line
+    lands on the new paint inside the tile and outside it stays where it was. Before, the line ran from the last
+    refined point at the tile's edge straight to the far vertex 100 m on, 1.35 m off the old course in the next
+    tile: a patch moved a tile nobody called changed (a false update of the change benchmark)."""
+    from changedet.patches.refine import PaintCells, RefineConfig, refine_to_paint
+
+    area = shapely.box(0, 0, 50, 50)
+    tid, cell = tiles.cell_of(*shapely.get_coordinates(LineString([(0, 18.5), (50, 18.5)]).segmentize(0.25)).T)
+    grid = np.full(tiles.CELLS_IN_TILE, 0.02)  # seen, no paint ...
+    grid[cell[tid == S.TILE]] = 0.5  # ... but on the new line
+    line, info = refine_to_paint(S.D1, S.D1, shapely.GeometryCollection(), area, PaintCells({S.TILE: grid}),
+                                 RefineConfig())
+    assert info["refined_median_m"] == pytest.approx(1.5)
+    outside = shapely.get_coordinates(line.difference(area).segmentize(0.25))
+    assert len(outside) and max(shapely.distance(shapely.points(outside), S.D1)) < 0.01
+    mid = shapely.get_coordinates(line.intersection(shapely.box(10, 0, 40, 50)).segmentize(0.5))
+    assert max(abs(mid[:, 1] - 18.5)) < 0.25  # and inside the patch it took the new paint
+
+
 def test_a_refinement_across_a_zig_zag_of_the_spliced_line_drops_the_fold_and_keeps_the_move():
     """The fused piece of a re-striped divider (paint moved 1.5 m over x 5..45) ends at x 22, where the splice
     zig-zags back onto the prior's line for the rest of the group. Sliding the tail onto the paint turns the

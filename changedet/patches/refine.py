@@ -147,11 +147,15 @@ def refine_to_paint(new: LineString, old: BaseGeometry, others: BaseGeometry, ar
                      np.concatenate([[0.0], shift[ok], [0.0]]))
     full[~inside] = 0.0
     refined = pts[inside] + full[inside, None] * nrm[inside]  # (Q, 2)
-    # outside the area the line keeps its own vertices (the prior's, spliced): merged in by arc length
+    # outside the area the line keeps its own course (the prior's, spliced): its vertices there, and the points where
+    # it crosses the area's edge, merged in by arc length (without the crossings, the chord from the last refined
+    # point to the next vertex outside, on a long prior segment tens of metres away, moved tiles no patch covers)
     verts = shapely.get_coordinates(new)
     keep = ~shapely.contains_xy(area, verts[:, 0], verts[:, 1])
-    at = np.concatenate([shapely.line_locate_point(new, shapely.points(verts[keep])), s[inside]])
-    xy = np.concatenate([verts[keep], refined])[np.argsort(at, kind="stable")]
+    edge = shapely.get_coordinates(new.intersection(area.boundary))  # (E, 2) on the line, at the area's edge
+    out = np.concatenate([verts[keep], edge])
+    at = np.concatenate([shapely.line_locate_point(new, shapely.points(out)), s[inside]])
+    xy = np.concatenate([out, refined])[np.argsort(at, kind="stable")]
     line = LineString(xy)
     if new.is_simple and not line.is_simple and not old.is_ring:
         # a shift where the spliced line zig-zags (a fused piece ending beside the prior's stretch) turns its
