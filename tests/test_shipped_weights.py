@@ -42,6 +42,19 @@ def test_the_baselines_have_the_paper_priormaskmaps_budget():
     assert steps["hrmapnet"] == steps["noprior"] == steps["priormaskmap_paper"]
 
 
+@pytest.mark.parametrize("name", ("hrmapnet", "noprior"))
+def test_the_realistic_sensor_baselines_are_their_paper_checkpoints_retrained_on_the_randomised_sensor(name):
+    """Issue 28: beside the paper comparison's baselines, the same networks with 2,000 more steps of the nightly
+    recipe's randomised sensor, the sensor the shipped PriorMaskMap was trained on (docs/results.md "Table 1 on
+    the realistic sensor"); both at one budget."""
+    ckpt = WEIGHTS_DIR / "realistic" / f"{name}_tiny.pt"
+    _, spec, _ = load_network(ckpt, expect=name)
+    record = json.loads(ckpt.with_suffix(".json").read_text())
+    paper = json.loads((WEIGHTS_DIR / f"{name}_tiny.json").read_text())
+    assert record["data"]["dataset_config"]["sensor_randomization"] is not None
+    assert record["init"]["total_steps"] == paper["total_steps"] and record["steps"] == 2000
+
+
 def test_the_shipped_priormaskmap_is_the_nightly_recipes():
     record = json.loads((WEIGHTS_DIR / "priormaskmap_tiny.json").read_text())
     assert record["data"]["prior_mix"] == "nightly" and record["data"]["dataset_config"]["nightly"]["world_side"] == 1.0
@@ -61,7 +74,7 @@ def test_the_shipped_pgmapnet_is_anchored_and_trained_on_the_nightly_towns():
 
 
 def test_the_weights_folder_is_within_budget():
-    assert sum(p.stat().st_size for p in WEIGHTS_DIR.iterdir() if p.is_file()) <= WEIGHTS_BUDGET_BYTES
+    assert sum(p.stat().st_size for p in WEIGHTS_DIR.rglob("*") if p.is_file()) <= WEIGHTS_BUDGET_BYTES
 
 
 @pytest.mark.parametrize("name", ("hrmapnet", "noprior"))
