@@ -120,11 +120,10 @@ class KerbContext:
 
     A kerb shows as a raised step on the far side of a boundary, a sidewalk as brighter ground; where the
     ground runs on past the boundary at road level and brightness (parking, driveways), neither shows. The
-    channels are those of `PaintContext`."""
+    channels, the ground band, the bright level and the road (asphalt) cells are those of `PaintContext`."""
 
     raised_m: tuple[float, float] = (0.06, 0.35)  # an observed cell this high above the ground is a step
     near_cells: int = 1  # a prior boundary cell counts as marked when a raised (or bright) cell lies this close
-    asphalt_cells: int = 3  # a ground cell this far from every prior line is road (0.9 m)
 
 
 KERB_CONTEXT = KerbContext()
@@ -149,7 +148,7 @@ def kerb_context(sensor: torch.Tensor, raster: torch.Tensor, kc: KerbContext = K
     bright = ground & (sensor[:, pc.intensity_ch] > pc.bright_level)
     lines = raster > OCC_THRESHOLD  # (B, 3, H, W)
     seen = lines[:, KERB_CLASS] & _near(obs, kc.near_cells)  # prior boundary cells where the frame saw something
-    road = ground & ~_near(lines.any(dim=1), kc.asphalt_cells)  # (B, H, W)
+    road = ground & ~_near(lines.any(dim=1), pc.asphalt_cells)  # (B, H, W)
     n_seen = seen.flatten(1).sum(1).clamp(min=1)  # (B,)
     on = (_near(raised, kc.near_cells) & seen).flatten(1).sum(1) / n_seen
     off = (raised & road).flatten(1).sum(1) / road.flatten(1).sum(1).clamp(min=1)
@@ -169,6 +168,21 @@ def frame_context(sensor: torch.Tensor, raster: torch.Tensor, cfg: ModelConfig) 
     return torch.cat(parts, dim=1)
 
 
+def _blind_labels(labels: torch.Tensor, gt_raster: torch.Tensor, prior_raster: torch.Tensor, seen: torch.Tensor,
+                  band_cells: int, unseen: tuple[int, ...], other: tuple[int, ...]) -> torch.Tensor:
+    """In the frames where `seen` (B,) is False, the erroneous cells of labels (B, H, W) within band_cells of a
+    line of the classes `unseen` (in either raster (B, 3, H, W)) and away from every line of the classes `other`
+    become IGNORE (the sensor could not tell them); a new (B, H, W) tensor."""
+    blind = ~seen.bool()
+    if not bool(blind.any()):
+        return labels
+    occ = lambda r, cls: (r[:, list(cls)] > OCC_THRESHOLD).any(dim=1)  # noqa: E731  (B, H, W)
+    near_unseen = _near(occ(gt_raster, unseen) | occ(prior_raster, unseen), band_cells)
+    near_other = _near(occ(gt_raster, other) | occ(prior_raster, other), band_cells)
+    hide = blind[:, None, None] & near_unseen & ~near_other & (labels == ERRONEOUS)
+    return torch.where(hide, torch.full_like(labels, IGNORE), labels)
+
+
 def kerb_blind_labels(labels: torch.Tensor, gt_raster: torch.Tensor, prior_raster: torch.Tensor,
                       kerb_seen: torch.Tensor, band_cells: int) -> torch.Tensor:
     """The label rule for frames whose ground does not mark the road boundary (issue 28).
@@ -178,14 +192,7 @@ def kerb_blind_labels(labels: torch.Tensor, gt_raster: torch.Tensor, prior_raste
     world that the prior lacks) is not something the ground could tell: its erroneous cells (within
     band_cells of those boundaries and away from every painted line) become IGNORE. Where the frame's
     kerbs show, a boundary without one stays erroneous. Returns a new (B, H, W) tensor."""
-    blind = ~kerb_seen.bool()
-    if not bool(blind.any()):
-        return labels
-    occ = lambda r, cls: (r[:, list(cls)] > OCC_THRESHOLD).any(dim=1)  # noqa: E731  (B, H, W)
-    kerb = _near(occ(gt_raster, (KERB_CLASS,)) | occ(prior_raster, (KERB_CLASS,)), band_cells)
-    paint = _near(occ(gt_raster, PAINT_CLASSES) | occ(prior_raster, PAINT_CLASSES), band_cells)
-    hide = blind[:, None, None] & kerb & ~paint & (labels == ERRONEOUS)
-    return torch.where(hide, torch.full_like(labels, IGNORE), labels)
+    return _blind_labels(labels, gt_raster, prior_raster, kerb_seen, band_cells, (KERB_CLASS,), PAINT_CLASSES)
 
 
 def paint_blind_labels(labels: torch.Tensor, gt_raster: torch.Tensor, prior_raster: torch.Tensor,
@@ -197,14 +204,7 @@ def paint_blind_labels(labels: torch.Tensor, gt_raster: torch.Tensor, prior_rast
     that the prior lacks, is not something the sensor could tell: its erroneous cells (within band_cells of
     those lines and away from every kerb) become IGNORE. Where the frame shows paint elsewhere, a line
     without paint IS the evidence of a deleted line, and the labels stay. Returns a new (B, H, W) tensor."""
-    blind = ~paint_seen.bool()
-    if not bool(blind.any()):
-        return labels
-    occ = lambda r, cls: (r[:, list(cls)] > OCC_THRESHOLD).any(dim=1)  # noqa: E731  (B, H, W)
-    paint = _near(occ(gt_raster, PAINT_CLASSES) | occ(prior_raster, PAINT_CLASSES), band_cells)
-    kerb = _near(occ(gt_raster, (KERB_CLASS,)) | occ(prior_raster, (KERB_CLASS,)), band_cells)
-    hide = blind[:, None, None] & paint & ~kerb & (labels == ERRONEOUS)
-    return torch.where(hide, torch.full_like(labels, IGNORE), labels)
+    return _blind_labels(labels, gt_raster, prior_raster, paint_seen, band_cells, PAINT_CLASSES, (KERB_CLASS,))
 
 
 def mix_prior_raster(
