@@ -8,6 +8,10 @@ Against the tolerant labels the network trains on (models.pace.tolerant_pace_lab
   * wrong prior cells: prior cells the change made erroneous (a moved line's old place, a deleted crossing);
   * missing cells: true cells the prior lacks (a moved line's new place, an inserted crossing);
   * reliable prior cells: the rest of the prior (should stay low);
+  * of these, the same-class ones (the truth has a line of the prior cell's class within tolerance + ignore) and
+    the class-swapped ones (the truth has only another class there: a kerb moved onto a divider's place by a
+    lane reduction). Eq. 2 labels on the union of the classes call a swapped cell reliable, though the prior's
+    line there is wrong, so a network that reads kerbs well is charged for flagging it;
 
 each as the mean P(erroneous) and the share whose argmax is erroneous. The recipe's held-out town is the default.
 
@@ -26,11 +30,11 @@ import torch
 
 from changedet.bench.model import WEIGHTS_DIR
 from changedet.frames.model_zoo import load_network
+from changedet.sensor.synthetic import SensorConfig, render_frame
 from changedet.synth import mix as M
 from changedet.synth.bias import LocalChangeConfig, local_world
 from changedet.synth.dataset import DatasetConfig, cached_frames, collate, make_sample
-from changedet.sensor.synthetic import SensorConfig, render_frame
-from models.pace import ERRONEOUS, OCC_THRESHOLD, RELIABLE, tolerant_pace_labels
+from models.pace import ERRONEOUS, OCC_THRESHOLD, RELIABLE, same_class_cells, tolerant_pace_labels
 
 CHANGE_TYPES = (M.LANE_GEOMETRY_CHANGE, M.DELETE_CROSSWALK, M.INSERT_CROSSWALK, M.DELETE_DIVIDER, M.LANE_ADDITION,
                 M.LANE_REDUCTION, M.LANE_WIDENING, M.LANE_NARROWING, M.LOCAL_WARP)
@@ -69,6 +73,9 @@ def score(model, samples: list[dict]) -> dict:
     argmax_err = p.argmax(1) == ERRONEOUS
     masks = {"wrong_prior": (labels == ERRONEOUS) & on_prior, "missing": (labels == ERRONEOUS) & ~on_prior,
              "reliable_prior": (labels == RELIABLE) & on_prior}
+    same = same_class_cells(batch["gt_raster"], batch["prior_raster"], TOLERANCE_CELLS + IGNORE_CELLS)
+    masks["reliable_same_class"] = masks["reliable_prior"] & same
+    masks["class_swapped"] = masks["reliable_prior"] & ~same
     out = {"frames": len(samples)}
     for name, m in masks.items():
         n = int(m.sum())

@@ -138,13 +138,14 @@ NETWORK_SOURCES = tuple(NETWORKS)  # frame sources whose PACE comes from a netwo
 #       --worlds osm:kotka,osm:<shared data>/osm/krems.osm.gz,osm:<shared data>/osm/monaco.osm.gz
 # (three training towns; per world a no-change run with 3 nights x 8 random drives and an 8-change run, seed 0,
 # auto-apply off so no patch resets evidence; the kept stores re-decided over a grid of floors). Over the 37
-# changed tiles, for the shipped checkpoint (realistic sensor, 2026-12-22): the tile share at 0.01 / 1 finds 26
+# changed tiles, for the first realistic-sensor checkpoint (2026-12-22): the tile share at 0.01 / 1 finds 26
 # with no false tile, 0.02 / 2 finds 24, the oracle's 0.04 / 4 finds 21 (this network's unchanged rows vote 0.1 %
 # at 0.01 / 1, 0.0 % at 0.04 / 4: its noise lies below both); element votes (a crossing's own cells) at 0.4-0.9
 # and mass 1-8 add no tile; vector votes (`vec_min_m`, stage 2) add noise votes and no true tile: they stay off.
 # The rule (no false tile, then the most true tiles, then the fewest noise votes, then the lowest tile floors
 # and the strictest element share) gives 0.01 / 1; the element votes stay 0.8 / 1 (what the previous checkpoint
 # was calibrated to, where they found a deleted crossing the tile share missed; here they change nothing).
+# The shipped paint + kerb context checkpoint (2026-12-22, same command): the same floors, 26 of 37, none false.
 MODEL_DECISION = DecisionConfig(
     vote_share=0.01,  # erroneous share of the tile's occupied mass; 0.02 finds one changed tile fewer
     min_err_mass=1.0,  # erroneous mass (cell-equivalents, 1 m^2); 2 finds one fewer (0.04 / 4: five fewer)

@@ -37,7 +37,7 @@ def pace_labels(gt_raster: torch.Tensor, prior_raster: torch.Tensor) -> torch.Te
     return tolerant_pace_labels(gt_raster, prior_raster, 0, 0)
 
 
-def _near(occ: torch.Tensor, cells: int) -> torch.Tensor:
+def near_cells(occ: torch.Tensor, cells: int) -> torch.Tensor:
     """(B, H, W) bool -> cells within `cells` (Chebyshev distance) of an occupied one."""
     if cells <= 0:
         return occ
@@ -60,13 +60,25 @@ def tolerant_pace_labels(gt_raster: torch.Tensor, prior_raster: torch.Tensor, to
     occ_gt = (gt_raster > OCC_THRESHOLD).any(dim=1)  # (B, H, W)
     occ_p = (prior_raster > OCC_THRESHOLD).any(dim=1)  # (B, H, W)
     far = tolerance_cells + ignore_cells
-    reliable = (occ_p & _near(occ_gt, tolerance_cells)) | (occ_gt & _near(occ_p, tolerance_cells))
-    erroneous = (occ_p & ~_near(occ_gt, far)) | (occ_gt & ~_near(occ_p, far))
+    reliable = (occ_p & near_cells(occ_gt, tolerance_cells)) | (occ_gt & near_cells(occ_p, tolerance_cells))
+    erroneous = (occ_p & ~near_cells(occ_gt, far)) | (occ_gt & ~near_cells(occ_p, far))
     labels = torch.full(occ_gt.shape, EMPTY, dtype=torch.long, device=gt_raster.device)
     labels[occ_gt | occ_p] = IGNORE
     labels[erroneous] = ERRONEOUS
     labels[reliable] = RELIABLE
     return labels
+
+
+def same_class_cells(gt_raster: torch.Tensor, prior_raster: torch.Tensor, cells: int) -> torch.Tensor:
+    """(B, C, H, W) rasters -> (B, H, W) bool: prior cells with a true line of one of their own classes within
+    `cells` (Chebyshev distance). Eq. 2 labels the union of the classes, so a prior divider where the world now
+    has a kerb (a lane reduction's boundary moved onto the divider's place) is "reliable" there; this tells
+    such class-swapped cells apart (bench.bench_pace_changes reports them separately)."""
+    occ_gt, occ_p = gt_raster > OCC_THRESHOLD, prior_raster > OCC_THRESHOLD  # (B, C, H, W)
+    hit = torch.zeros(occ_p.shape[0], *occ_p.shape[2:], dtype=torch.bool, device=prior_raster.device)
+    for c in range(occ_p.shape[1]):
+        hit |= occ_p[:, c] & near_cells(occ_gt[:, c], cells)
+    return hit
 
 
 PAINT_CLASSES = (0, 1)  # divider, ped_crossing: what the lidar sees as paint (a boundary is a kerb: height)
@@ -106,9 +118,9 @@ def paint_context(sensor: torch.Tensor, raster: torch.Tensor, pc: PaintContext =
     bright = ground & (sensor[:, pc.intensity_ch] > pc.bright_level)  # (B, H, W)
     lines = raster > OCC_THRESHOLD  # (B, 3, H, W)
     painted = lines[:, list(PAINT_CLASSES)].any(dim=1)  # (B, H, W)
-    seen = _near(ground, pc.near_cells) & painted  # prior paint cells where the ground was seen
-    shown = _near(bright, pc.near_cells) & seen
-    asphalt = ground & ~_near(lines.any(dim=1), pc.asphalt_cells)  # (B, H, W)
+    seen = near_cells(ground, pc.near_cells) & painted  # prior paint cells where the ground was seen
+    shown = near_cells(bright, pc.near_cells) & seen
+    asphalt = ground & ~near_cells(lines.any(dim=1), pc.asphalt_cells)  # (B, H, W)
     on = shown.flatten(1).sum(1) / seen.flatten(1).sum(1).clamp(min=1)  # (B,)
     off = (bright & asphalt).flatten(1).sum(1) / asphalt.flatten(1).sum(1).clamp(min=1)
     return torch.stack([on, off], dim=1).to(sensor.dtype)  # (B, 2)
@@ -147,12 +159,12 @@ def kerb_context(sensor: torch.Tensor, raster: torch.Tensor, kc: KerbContext = K
     ground = obs & (h.abs() < pc.ground_band_m)
     bright = ground & (sensor[:, pc.intensity_ch] > pc.bright_level)
     lines = raster > OCC_THRESHOLD  # (B, 3, H, W)
-    seen = lines[:, KERB_CLASS] & _near(obs, kc.near_cells)  # prior boundary cells where the frame saw something
-    road = ground & ~_near(lines.any(dim=1), pc.asphalt_cells)  # (B, H, W)
+    seen = lines[:, KERB_CLASS] & near_cells(obs, kc.near_cells)  # prior boundary cells where the frame saw something
+    road = ground & ~near_cells(lines.any(dim=1), pc.asphalt_cells)  # (B, H, W)
     n_seen = seen.flatten(1).sum(1).clamp(min=1)  # (B,)
-    on = (_near(raised, kc.near_cells) & seen).flatten(1).sum(1) / n_seen
+    on = (near_cells(raised, kc.near_cells) & seen).flatten(1).sum(1) / n_seen
     off = (raised & road).flatten(1).sum(1) / road.flatten(1).sum(1).clamp(min=1)
-    walk = (_near(bright, kc.near_cells) & seen).flatten(1).sum(1) / n_seen
+    walk = (near_cells(bright, kc.near_cells) & seen).flatten(1).sum(1) / n_seen
     return torch.stack([on, off, walk], dim=1).to(sensor.dtype)  # (B, 3)
 
 
@@ -177,8 +189,8 @@ def _blind_labels(labels: torch.Tensor, gt_raster: torch.Tensor, prior_raster: t
     if not bool(blind.any()):
         return labels
     occ = lambda r, cls: (r[:, list(cls)] > OCC_THRESHOLD).any(dim=1)  # noqa: E731  (B, H, W)
-    near_unseen = _near(occ(gt_raster, unseen) | occ(prior_raster, unseen), band_cells)
-    near_other = _near(occ(gt_raster, other) | occ(prior_raster, other), band_cells)
+    near_unseen = near_cells(occ(gt_raster, unseen) | occ(prior_raster, unseen), band_cells)
+    near_other = near_cells(occ(gt_raster, other) | occ(prior_raster, other), band_cells)
     hide = blind[:, None, None] & near_unseen & ~near_other & (labels == ERRONEOUS)
     return torch.where(hide, torch.full_like(labels, IGNORE), labels)
 

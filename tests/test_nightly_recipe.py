@@ -176,3 +176,18 @@ def test_local_world_keeps_each_lines_dash_pattern():
                 assert f == dashed[k]
     with pytest.raises(ValueError, match="dashed flags"):
         local_world(lines, dashed[:2], np.random.default_rng(0))
+
+
+def test_a_prior_divider_where_the_world_has_a_kerb_is_reliable_by_eq2_but_not_same_class():
+    """bench_pace_changes scores the right cells of a change on the same-class ones: a lane reduction moves the
+    kerb onto a divider's place, where Eq. 2 (on the union of the classes) calls the prior divider reliable."""
+    from models.pace import same_class_cells
+
+    prior = _raster([20, 30])  # two dividers
+    gt = _raster([30])
+    gt[0, 2, 20, 10:40] = 1.0  # the world: a kerb where the first divider was
+    lab = tolerant_pace_labels(gt, prior, 1, 1)[0]
+    same = same_class_cells(gt, prior, 2)[0]
+    assert int(lab[20, 25]) == RELIABLE and int(lab[30, 25]) == RELIABLE
+    assert not bool(same[20, 25]) and bool(same[30, 25])
+    assert not bool(same[0, 0])  # no prior line: not a prior cell at all
