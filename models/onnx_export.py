@@ -36,7 +36,7 @@ from models.dpqg import cmask_cells, sample_cells
 from models.pace import RELIABLE
 from models.priormaskmap import NO_QUERY_LOGIT, PriorMaskMap
 
-EXPORT_VERSION = 1  # bump when the graphs below change: cached exports of an older version are rebuilt
+EXPORT_VERSION = 2  # bump when the graphs below change: cached exports of an older version are rebuilt
 OPSET = 17  # GridSample since opset 16 (the decoder's deformable attention); LayerNormalization since 17
 DENSE_INPUTS = ("sensor", "prior_raster")
 DENSE_OUTPUTS = ("pace_logits", "beta", "ctx", "keep")

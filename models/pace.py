@@ -38,10 +38,22 @@ def pace_labels(gt_raster: torch.Tensor, prior_raster: torch.Tensor) -> torch.Te
 
 
 def near_cells(occ: torch.Tensor, cells: int) -> torch.Tensor:
-    """(B, H, W) bool -> cells within `cells` (Chebyshev distance) of an occupied one."""
+    """(B, H, W) bool -> cells within `cells` (Chebyshev distance) of an occupied one: a square dilation, done as
+    a dilation along the columns, then along the rows (the same cells as a (2 cells + 1)^2 max pool; a stride-1
+    max pool is 10-20x slower on a CPU, and the frame contexts run it seven times per forward)."""
     if cells <= 0:
         return occ
-    return F.max_pool2d(occ[:, None].float(), 2 * cells + 1, stride=1, padding=cells)[:, 0] > 0
+    return _dilate_along(_dilate_along(occ, cells, dim=-1), cells, dim=-2)
+
+
+def _dilate_along(x: torch.Tensor, cells: int, dim: int) -> torch.Tensor:
+    """bool x -> x OR its copies shifted by 1..cells either way along `dim` (zeros shifted in)."""
+    n = x.shape[dim]
+    out = x
+    for d in range(1, min(cells, n - 1) + 1):
+        pad = torch.zeros_like(x.narrow(dim, 0, d))
+        out = out | torch.cat([pad, x.narrow(dim, 0, n - d)], dim=dim) | torch.cat([x.narrow(dim, d, n - d), pad], dim=dim)
+    return out
 
 
 def tolerant_pace_labels(gt_raster: torch.Tensor, prior_raster: torch.Tensor, tolerance_cells: int,

@@ -191,3 +191,18 @@ def test_a_prior_divider_where_the_world_has_a_kerb_is_reliable_by_eq2_but_not_s
     assert int(lab[20, 25]) == RELIABLE and int(lab[30, 25]) == RELIABLE
     assert not bool(same[20, 25]) and bool(same[30, 25])
     assert not bool(same[0, 0])  # no prior line: not a prior cell at all
+
+
+@pytest.mark.parametrize("shape", [(2, 60, 30), (1, 1, 1), (3, 5, 2)])
+def test_near_cells_is_the_square_max_pool_dilation(shape):
+    """models.pace.near_cells (labels, frame contexts) dilates by shifted copies: the same cells as the stride-1 max
+    pool it replaced, at the grid's edges too."""
+    import torch.nn.functional as F
+
+    from models.pace import near_cells
+
+    g = torch.Generator().manual_seed(0)
+    for cells in range(4):
+        occ = torch.rand(shape, generator=g) > 0.95
+        want = occ if cells == 0 else F.max_pool2d(occ[:, None].float(), 2 * cells + 1, stride=1, padding=cells)[:, 0] > 0
+        assert torch.equal(near_cells(occ, cells), want), cells
